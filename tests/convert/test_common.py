@@ -1,0 +1,163 @@
+"""Tests for drivemvs_jax.convert.common: loaders, layout conversions, KeyMapper report."""
+
+import importlib.util
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from safetensors.numpy import save_file
+
+from drivemvs_jax.convert import common
+
+
+def _np_conv2d(x, w, b, stride, pad):
+  """Reference correlation in float64: x [H,W,I], torch w (O,I,kh,kw) -> [H',W',O]."""
+  x = np.pad(x.astype(np.float64), ((pad, pad), (pad, pad), (0, 0)))
+  o, _, kh, kw = w.shape
+  hh = (x.shape[0] - kh) // stride + 1
+  ww = (x.shape[1] - kw) // stride + 1
+  y = np.zeros((hh, ww, o))
+  for i in range(hh):
+    for j in range(ww):
+      patch = x[i * stride:i * stride + kh, j * stride:j * stride + kw]  # kh,kw,I
+      y[i, j] = np.einsum("hwc,ochw->o", patch, w.astype(np.float64))
+  return y + b
+
+
+def _np_conv_transpose2d(x, w, b, stride, pad):
+  """Transposed conv by its definition (scatter-add), torch w (I,O,kh,kw)."""
+  h, wd, _ = x.shape
+  _, o, kh, kw = w.shape
+  full = np.zeros(((h - 1) * stride + kh, (wd - 1) * stride + kw, o))
+  for yy in range(h):
+    for xx in range(wd):
+      full[yy * stride:yy * stride + kh, xx * stride:xx * stride + kw] += np.einsum(
+          "c,cohw->hwo", x[yy, xx].astype(np.float64), w.astype(np.float64))
+  full = full[pad:full.shape[0] - pad, pad:full.shape[1] - pad]
+  return full + b
+
+
+def test_conv2d_kernel_matches_reference_correlation():
+  rng = np.random.default_rng(0)
+  x = rng.normal(size=(1, 9, 11, 3)).astype(np.float32)
+  w = rng.normal(size=(5, 3, 3, 3)).astype(np.float32)
+  b = rng.normal(size=(5,)).astype(np.float32)
+  conv = nn.Conv(5, (3, 3), strides=2, padding=((1, 1), (1, 1)))
+  y = conv.apply({"params": {"kernel": common.conv2d_kernel(w), "bias": b}}, x)
+  np.testing.assert_allclose(np.asarray(y[0]), _np_conv2d(x[0], w, b, 2, 1), atol=1e-5)
+
+
+def test_linear_kernel():
+  rng = np.random.default_rng(1)
+  w = rng.normal(size=(4, 6)).astype(np.float32)
+  x = rng.normal(size=(2, 6)).astype(np.float32)
+  y = nn.Dense(4).apply({"params": {"kernel": common.linear_kernel(w), "bias": np.zeros(4)}}, x)
+  np.testing.assert_allclose(np.asarray(y), x @ w.T, atol=1e-5)
+
+
+@pytest.mark.parametrize("kernel,stride,pad", [(4, 4, 0), (2, 2, 0), (4, 2, 1), (3, 1, 1)])
+def test_conv_transpose2d_orientation(kernel, stride, pad):
+  """Pins the kernel flip: both non-overlapping (k = s) and overlapping cases."""
+  rng = np.random.default_rng(kernel * 10 + stride)
+  x = rng.normal(size=(1, 3, 4, 3)).astype(np.float32)
+  w = rng.normal(size=(3, 2, kernel, kernel)).astype(np.float32)  # (I, O, kh, kw)
+  b = rng.normal(size=(2,)).astype(np.float32)
+  p = common.conv_transpose_padding(kernel, pad)
+  layer = nn.ConvTranspose(2, (kernel, kernel), strides=(stride, stride), padding=(p, p))
+  y = layer.apply({"params": {"kernel": common.conv_transpose2d_kernel(w), "bias": b}}, x)
+  ref = _np_conv_transpose2d(x[0], w, b, stride, pad)
+  assert y.shape[1:3] == ref.shape[:2]
+  np.testing.assert_allclose(np.asarray(y[0]), ref, atol=1e-5)
+
+
+def test_layout_helpers_reject_wrong_rank():
+  with pytest.raises(ValueError, match="Conv2d"):
+    common.conv2d_kernel(np.zeros((3, 3)))
+  with pytest.raises(ValueError, match="Linear"):
+    common.linear_kernel(np.zeros((3, 3, 1)))
+
+
+def test_load_state_dict_formats(tmp_path):
+  sd = {"a.weight": np.arange(6, dtype=np.float32).reshape(2, 3),
+        "a.bias": np.ones(2, np.float64)}
+  save_file({k: v.astype(np.float32) for k, v in sd.items()}, str(tmp_path / "w.safetensors"))
+  np.savez(tmp_path / "w.npz", **sd)
+  for name in ("w.safetensors", "w.npz"):
+    got = common.load_state_dict(tmp_path / name)
+    assert set(got) == set(sd)
+    assert got["a.bias"].dtype == np.float32  # floating types normalised to float32
+    np.testing.assert_array_equal(got["a.weight"], sd["a.weight"])
+  with pytest.raises(ValueError, match="unsupported weights format"):
+    (tmp_path / "w.txt").write_text("x")
+    common.load_state_dict(tmp_path / "w.txt")
+  with pytest.raises(FileNotFoundError, match="nothere"):
+    common.load_state_dict(tmp_path / "nothere.safetensors")
+
+
+@pytest.mark.skipif(importlib.util.find_spec("torch") is not None, reason="torch installed")
+def test_torch_files_without_torch_give_install_hint(tmp_path):
+  (tmp_path / "m.ckpt").write_bytes(b"\0")
+  with pytest.raises(ImportError, match=r"pip install drivemvs_jax\[torch\]"):
+    common.load_state_dict(tmp_path / "m.ckpt")
+
+
+def test_unwrap_lightning_nesting():
+  inner = {"w": np.zeros(2)}
+  assert common._unwrap_checkpoint({"state_dict": inner, "epoch": 3}, "x") is inner
+  with pytest.raises(ValueError, match="no tensors"):
+    common._unwrap_checkpoint({"epoch": 3}, "x")
+
+
+def test_load_vector_file(data_dir):
+  params, inputs, outputs, inter, meta = common.load_vector_file(
+      data_dir / "matching_encoder_public.safetensors")
+  assert "net.0.weight" in params and "image" in inputs and "features" in outputs
+  assert any(k.startswith("net.") for k in inter)
+  assert meta["set"] == "matching_encoder"
+  assert isinstance(meta["build"], dict) and len(meta["build"]["image_hw"]) == 2
+
+
+class _Tiny(nn.Module):
+
+  @nn.compact
+  def __call__(self, x, train: bool = False):
+    x = nn.Dense(3, name="fc")(x)
+    return nn.BatchNorm(use_running_average=not train, name="bn")(x)
+
+
+def test_key_mapper_report_and_errors():
+  template = jax.eval_shape(_Tiny().init, jax.random.key(0), jnp.zeros((1, 4)))
+  sd = {"fc.weight": np.ones((3, 4), np.float32), "fc.bias": np.zeros(3, np.float32),
+        "bn.weight": np.ones(3, np.float32), "bn.bias": np.zeros(3, np.float32),
+        "bn.running_mean": np.zeros(3, np.float32), "bn.running_var": np.ones(3, np.float32),
+        "bn.num_batches_tracked": np.zeros((), np.int64), "extra.buffer": np.zeros(1)}
+  m = common.KeyMapper(sd, template=template, source_name="tiny")
+  m.linear("fc", "fc")
+  m.batch_norm("bn", "bn")
+  variables, report = m.finish()
+  assert report.unused == ["extra.buffer"]
+  assert "bn.num_batches_tracked" in report.skipped
+  assert variables["batch_stats"]["bn"]["var"].shape == (3,)
+  y = _Tiny().apply(variables, np.ones((1, 4), np.float32))
+  np.testing.assert_allclose(np.asarray(y), 4.0 / np.sqrt(1 + 1e-5) * np.ones((1, 3)),
+                             rtol=1e-6)
+
+  # Missing target leaves raise by name.
+  m2 = common.KeyMapper(sd, template=template)
+  m2.linear("fc", "fc")
+  with pytest.raises(KeyError, match="params/bn/scale"):
+    m2.finish()
+  # Shape mismatch names the source key and both shapes.
+  m3 = common.KeyMapper({**sd, "fc.weight": np.ones((3, 5), np.float32)}, template=template)
+  with pytest.raises(ValueError, match=r"fc\.weight.*\(5, 3\).*\(4, 3\)"):
+    m3.linear("fc", "fc")
+  # Missing source key names it.
+  with pytest.raises(KeyError, match="nope.weight"):
+    m3.linear("nope", "fc")
+  with pytest.raises(KeyError, match="not used"):
+    m4 = common.KeyMapper(sd, template=template)
+    m4.linear("fc", "fc")
+    m4.batch_norm("bn", "bn")
+    m4.finish(strict_unused=True)

@@ -1,0 +1,238 @@
+"""View-agnostic cost volume: parity with MVSAnywhere's vectors, plus the static-pose branch.
+
+Every `cost_volume_*.safetensors` in tests/data is checked (hidden variants use other sizes,
+near-static and exactly static poses); sizes, planes and views are read from the file.
+Tolerances and exclusions: vectors README §7.
+"""
+
+import functools
+import pathlib
+
+import jax
+import numpy as np
+import pytest
+
+from drivemvs_jax.convert import common
+from drivemvs_jax.convert import mvsanywhere as convert_mvsa
+from drivemvs_jax.models import cost_volume as cv
+
+DATA_DIR = pathlib.Path(__file__).resolve().parents[1] / "data"
+
+TOL = {  # name -> (atol, rtol)
+    "cost_volume": (2e-4, 1e-4),
+    "mlp_output": (2e-4, 1e-4),
+    "mlp_input": (1e-3, 1e-4),
+    "depth_planes": (0.0, 1e-6),
+    "pose_distance_raw": (1e-5, 1e-4),
+}
+NEAR_TIE = 1e-4
+
+
+def _vector_files():
+  return sorted(DATA_DIR.glob("cost_volume_*.safetensors"))
+
+
+def _assert_close(name, got, want, atol, rtol, where=None):
+  got = np.asarray(got, np.float64)
+  want = np.asarray(want, np.float64)
+  assert got.shape == want.shape, f"{name}: shape {got.shape} != {want.shape}"
+  err = np.abs(got - want)
+  bad = err > atol + rtol * np.abs(want)
+  if where is not None:
+    bad &= where
+  assert not bad.any(), (f"{name}: {bad.sum()} of {bad.size} elements out of tolerance, "
+                         f"max abs err {err.max():.3g}")
+
+
+def module_args(inputs):
+  """The reference call's inputs in this port's layout (channels-last, 3x3 K)."""
+  b, n = inputs["src_feats"].shape[:2]
+  return (np.transpose(inputs["cur_feats"], (0, 2, 3, 1)),
+          np.transpose(inputs["src_feats"], (0, 1, 3, 4, 2)),
+          inputs["cur_invK_matching"][:, :3, :3],
+          inputs["src_K_matching"][:, :, :3, :3],
+          inputs["src_cam_T_cur_cam"],
+          inputs["cur_cam_T_src_cam"],
+          np.ones((b, n), bool),
+          inputs["min_depth"].reshape(b),
+          inputs["max_depth"].reshape(b))
+
+
+@functools.lru_cache(maxsize=None)
+def _apply_fn(num_planes, plane_chunk=4, train=False):
+  model = cv.CostVolume(num_planes=num_planes, plane_chunk=plane_chunk)
+  return jax.jit(lambda v, *a: model.apply(v, *a, train=train, return_metadata=True))
+
+
+@pytest.fixture(scope="module", params=_vector_files(), ids=lambda p: p.stem)
+def parity(request):
+  vf = common.load_vector_file(request.param)
+  args = module_args(vf.inputs)
+  num_planes = int(vf.params["linear_ramp_1d11"].size)
+  model = cv.CostVolume(num_planes=num_planes)
+  template = jax.eval_shape(lambda: model.init(jax.random.key(0), *args))
+  variables, report = convert_mvsa.convert_cost_volume(vf.params, template=template)
+  cost, aux = _apply_fn(num_planes)(variables, *args)
+  return vf, args, variables, report, np.asarray(cost), jax.tree.map(np.asarray, aux)
+
+
+def test_converter_uses_every_tensor(parity):
+  report = parity[3]
+  assert report.unused == [] and report.missing == []
+
+
+def test_cost_volume(parity):
+  vf, _, _, _, cost, _ = parity
+  _assert_close("cost_volume", np.transpose(cost, (0, 3, 1, 2)), vf.outputs["cost_volume"],
+                *TOL["cost_volume"])
+
+
+def test_depth_planes(parity):
+  vf, _, _, _, cost, aux = parity
+  want = vf.outputs["depth_planes"]  # (B, D, h, w), constant over pixels
+  got = np.broadcast_to(aux["depth_planes"][:, :, None, None], want.shape)
+  _assert_close("depth_planes", got, want, *TOL["depth_planes"])
+
+
+def test_lowest_cost_outside_near_ties(parity):
+  vf, _, _, _, _, aux = parity
+  ref_cost = np.sort(vf.outputs["cost_volume"], axis=1)
+  clear = (ref_cost[:, -1] - ref_cost[:, -2]) > NEAR_TIE
+  assert clear.any()
+  # A plane depth: equal up to the planes' own tolerance (an ulp of the ramp).
+  _assert_close("lowest_cost", aux["lowest_cost"], vf.outputs["lowest_cost"], 0.0, 1e-6,
+                where=clear)
+
+
+def test_overall_mask_exact(parity):
+  vf, _, _, _, _, aux = parity
+  np.testing.assert_array_equal(aux["overall_mask"].astype(np.float32),
+                                vf.outputs["overall_mask"])
+
+
+def test_every_intermediate(parity):
+  vf, _, _, _, _, aux = parity
+  assert vf.intermediates
+  for name, want in vf.intermediates.items():
+    if name in ("mlp_input", "mlp_output"):
+      got = aux[name]
+      tol = TOL[name]
+    elif name.startswith("pose_distance_raw/"):
+      got = aux["pose_distance_raw"][name.split("/", 1)[1]]
+      tol = TOL["pose_distance_raw"]
+    else:
+      raise AssertionError(f"unknown intermediate '{name}' in {vf.metadata.get('set')}")
+    _assert_close(name, got, want, *tol)
+
+
+def test_chunking_and_remat_do_not_change_the_result(parity):
+  vf, args, variables, _, cost, _ = parity
+  d = int(vf.params["linear_ramp_1d11"].size)
+  # A chunk that does not divide D, and the training path (rematerialised).
+  other, _ = _apply_fn(d, plane_chunk=3, train=True)(variables, *args)
+  np.testing.assert_allclose(np.asarray(other), cost, atol=1e-6, rtol=0)
+
+
+def test_exactly_static_poses(parity):
+  """All relative poses identity: pose distances are 0 (divisor 1), rays coincide, no NaN."""
+  vf, args, variables, _, _, _ = parity
+  b, n = args[6].shape
+  eye = np.broadcast_to(np.eye(4, dtype=np.float32), (b, n, 4, 4))
+  static = list(args)
+  static[3] = np.broadcast_to(np.linalg.inv(args[2])[:, None],
+                              (b, n, 3, 3)).astype(np.float32)  # source K = reference K
+  static[4] = static[5] = eye
+  d = int(vf.params["linear_ramp_1d11"].size)
+  cost, aux = _apply_fn(d)(variables, *static)
+  meta = np.asarray(aux["mlp_input"])
+  assert np.isfinite(np.asarray(cost)).all() and np.isfinite(meta).all()
+  c = args[0].shape[-1]
+  np.testing.assert_array_equal(meta[..., 2 * c + 11:], 0.0)  # pose channels 43-45
+  np.testing.assert_allclose(meta[..., 2 * c + 4], 1.0, atol=1e-6)  # cosine of equal rays
+  np.testing.assert_allclose(meta[..., 2 * c + 5:2 * c + 8], meta[..., 2 * c + 8:2 * c + 11],
+                             atol=1e-6)
+  # An identity warp: every plane samples each source feature map at its own pixel centres.
+  np.testing.assert_allclose(meta[..., :c], np.broadcast_to(args[1][:, :, None], meta.shape[:-1]
+                                                            + (c,)), atol=1e-4)
+  planes = np.asarray(aux["depth_planes"])
+  dmin, dmax = args[7], args[8]
+  z_norm = (planes[:, None, :, None, None] + 1e-8 - dmin[:, None, None, None, None]) / dmax[
+      :, None, None, None, None]
+  np.testing.assert_allclose(meta[..., 2 * c + 1], np.broadcast_to(z_norm, meta.shape[:-1]),
+                             atol=1e-6)
+
+
+def test_pose_distance_normalisation_closed_form():
+  rng = np.random.default_rng(0)
+  angle = 0.3
+  rot = np.array([[np.cos(angle), -np.sin(angle), 0], [np.sin(angle), np.cos(angle), 0],
+                  [0, 0, 1]])
+  poses = np.tile(np.eye(4), (1, 3, 1, 1))
+  poses[0, 0, :3, :3] = rot
+  poses[0, 1, :3, 3] = [0.3, 0.4, 0.0]
+  poses[0, 2, :3, 3] = rng.normal(size=3) * 10  # a padded view with a huge baseline
+  combined, r, t = (np.asarray(x) for x in cv.pose_distance(poses.astype(np.float32)))
+  r_want = np.sqrt(2 * (1 - (1 + 2 * np.cos(angle)) / 3))
+  np.testing.assert_allclose(r[0, :2], [r_want, 0.0], atol=1e-6)
+  np.testing.assert_allclose(t[0, :2], [0.0, 0.5], atol=1e-6)
+  valid = np.array([[True, True, False]])
+  norm_t = np.asarray(cv._normalize_over_views(t, valid))
+  np.testing.assert_allclose(norm_t[0, :2], [0.0, 1.0], atol=1e-6)  # padded view ignored
+  zeros = np.zeros((1, 2), np.float32)
+  np.testing.assert_array_equal(cv._normalize_over_views(zeros, np.ones((1, 2), bool)), zeros)
+
+
+def test_bad_inputs_name_the_argument(parity):
+  _, args, variables, _, _, _ = parity
+  model = cv.CostVolume(num_planes=4)
+  bad = list(args)
+  bad[3] = args[3][:, :, :2]
+  with pytest.raises(ValueError, match="src_K"):
+    jax.eval_shape(lambda: model.apply(variables, *bad))
+  with pytest.raises(ValueError, match="prompts"):
+    jax.eval_shape(lambda: cv.CostVolume(num_planes=4, pacv=True).init(
+        jax.random.key(0), *args))
+
+
+@pytest.mark.parametrize("path", sorted(DATA_DIR.glob("full_model_*.safetensors")),
+                         ids=lambda p: p.stem)
+def test_full_model_pass0_encoder_and_cost_volume(path):
+  """Composition at the full model's sizes: images -> matching features -> pass-0 volume,
+  with the relative poses computed from cam_T_world as DepthModel.forward does (float32)."""
+  from drivemvs_jax.models import matching_encoder as me  # pylint: disable=g-import-not-at-top
+  vf = common.load_vector_file(path)
+  inp, inter = vf.inputs, vf.intermediates
+  b, n = inp["src_images"].shape[:2]
+  images = np.concatenate([inp["cur_image"][:, None], inp["src_images"]], axis=1)
+  images = np.transpose(images.reshape((b * (1 + n),) + images.shape[2:]), (0, 2, 3, 1))
+  enc_vars, report = convert_mvsa.convert_matching_encoder(vf.params, prefix="matching_model.")
+  assert report.unused == []
+  # The reference runs the encoder one image at a time; in eval mode that is the same maths.
+  feats = np.asarray(jax.jit(me.MatchingEncoder().apply)(enc_vars, images))
+  feats = feats.reshape((b, 1 + n) + feats.shape[1:])
+  _assert_close("matching_feats_cur", feats[:, 0],
+                np.transpose(inter["matching_feats_cur"], (0, 2, 3, 1)), 1e-4, 1e-4)
+  _assert_close("matching_feats_src", feats[:, 1:],
+                np.transpose(inter["matching_feats_src"], (0, 1, 3, 4, 2)), 1e-4, 1e-4)
+
+  src_T_ref = np.einsum("bnij,bjk->bnik", inp["src_cam_T_world"], inp["cur_world_T_cam"])
+  ref_T_src = np.einsum("bij,bnjk->bnik", inp["cur_cam_T_world"], inp["src_world_T_cam"])
+  _assert_close("src_cam_T_cur_cam", src_T_ref, inter["src_cam_T_cur_cam"], 1e-6, 1e-5)
+  _assert_close("cur_cam_T_src_cam", ref_T_src, inter["cur_cam_T_src_cam"], 1e-6, 1e-5)
+  d = int(vf.params["cost_volume.linear_ramp_1d11"].size)
+  cv_vars, _ = convert_mvsa.convert_cost_volume(vf.params, prefix="cost_volume.")
+  model = cv.CostVolume(num_planes=d)
+  cost, aux = jax.jit(model.apply)(
+      cv_vars, feats[:, 0], feats[:, 1:], inp["cur_invK_matching"][:, :3, :3],
+      inp["src_K_matching"][:, :, :3, :3], src_T_ref.astype(np.float32),
+      ref_T_src.astype(np.float32), np.ones((b, n), bool),
+      inter["pass0/min_depth"].reshape(b), inter["pass0/max_depth"].reshape(b))
+  # README §7: 1e-3, or 1e-2 for a near-stationary sample (largest baseline below 1 cm),
+  # whose reprojection is ill-conditioned even in the float32 reference.
+  baseline = np.linalg.norm(ref_T_src[..., :3, 3], axis=-1).max(axis=1)  # [B]
+  atol = np.where(baseline < 0.01, 1e-2, 1e-3)[:, None, None, None]
+  _assert_close("pass0/cost_volume", np.transpose(np.asarray(cost), (0, 3, 1, 2)),
+                inter["pass0/cost_volume"], atol, 1e-3)
+  _assert_close("pass0/depth_planes", aux["depth_planes"], inter["pass0/depth_planes"], 0, 1e-6)
+  np.testing.assert_array_equal(np.asarray(aux["overall_mask"]).astype(np.float32),
+                                inter["pass0/overall_mask"])
