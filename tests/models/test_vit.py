@@ -1,0 +1,195 @@
+"""DINOv2 ViT / MonoEncoder parity with the MVSAnywhere reference vectors, converter, Block.
+
+Sizes (image, patch grid, widths, layer list) are read from each vector file, so the hidden
+variants (`*_hidden.safetensors`, other sizes) run through the same tests when present.
+"""
+import pathlib
+import types
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from drivemvs_jax.convert import common
+from drivemvs_jax.convert import vit_dpt
+from drivemvs_jax.models import vit
+
+DATA = pathlib.Path(__file__).resolve().parents[1] / "data"
+DINO_FILES = sorted(DATA.glob("dinov2_*.safetensors"))
+FULL_FILES = sorted(DATA.glob("full_model_*.safetensors"))
+TOL = dict(atol=5e-4, rtol=1e-4)  # vectors README §7: dinov2 tokens, cls, block outputs
+FULL_TOL = dict(atol=1e-3, rtol=1e-3)  # full_model: mono / CV tokens
+
+
+def _nhwc(a):
+  return np.transpose(a, (0, 2, 3, 1))
+
+
+def _mono_encoder(config):
+  v = config["vit"]
+  return vit.MonoEncoder(v["embed_dim"], v["depth"], v["num_heads"], v["mlp_ratio"],
+                         tuple(config["mono_intermediate_layers"]))
+
+
+@pytest.fixture(scope="module", params=DINO_FILES, ids=lambda p: p.stem)
+def dino(request):
+  vf = common.load_vector_file(request.param)
+  model = _mono_encoder(vf.metadata["config"])
+  images = _nhwc(vf.inputs["image"])
+  template = jax.eval_shape(model.init, jax.random.key(0), images)
+  params, report = vit_dpt.convert_mono_encoder(vf.params, template=template)
+  feats, aux = jax.jit(lambda p, x: model.apply({"params": p}, x))(params, images)
+  return types.SimpleNamespace(vf=vf, model=model, params=params, report=report, feats=feats,
+                               aux=aux, template=template)
+
+
+def test_dinov2_outputs_match_reference(dino):
+  idx = dino.vf.metadata["config"]["mono_intermediate_layers"]
+  assert len(dino.feats) == len(idx)
+  for (patch, cls), i in zip(dino.feats, idx):
+    np.testing.assert_allclose(np.asarray(patch), dino.vf.outputs[f"layer{i:02d}/patch_tokens"],
+                               err_msg=f"layer{i:02d} patch", **TOL)
+    np.testing.assert_allclose(np.asarray(cls), dino.vf.outputs[f"layer{i:02d}/cls_token"],
+                               err_msg=f"layer{i:02d} cls", **TOL)
+
+
+def test_dinov2_intermediates_match_reference(dino):
+  ref = dino.vf.intermediates
+  aux = dino.aux
+  np.testing.assert_allclose(np.asarray(aux["resized_image"]), _nhwc(ref["resized_image"]),
+                             atol=1e-5, rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(aux["pos_embed_interpolated"]),
+                             ref["pos_embed_interpolated"], atol=1e-5, rtol=1e-5)
+  np.testing.assert_allclose(np.asarray(aux["patch_embed"]), ref["patch_embed"], **TOL)
+  np.testing.assert_allclose(np.asarray(aux["block_input_0"]), ref["block_input_0"], **TOL)
+  blocks = sorted(k for k in ref if k.startswith("block_output_"))
+  assert len(blocks) == dino.vf.metadata["config"]["vit"]["depth"]
+  for k in blocks:
+    np.testing.assert_allclose(np.asarray(aux[k]), ref[k], err_msg=k, **TOL)
+
+
+def test_dinov2_patch_grid_is_h_over_16(dino):
+  h, w = dino.vf.inputs["image"].shape[2:]
+  assert tuple(int(v) for v in dino.aux["patch_hw"]) == (h // 16, w // 16)
+  assert dino.feats[0][0].shape[1] == (h // 16) * (w // 16)
+
+
+def test_converter_report_is_complete(dino):
+  assert dino.report.unused == []
+  assert dino.report.missing == []
+  assert dino.report.skipped == ["model.mask_token"]
+
+
+@pytest.mark.parametrize("new_prefix", ["", "pretrained.", "encoder.model.",
+                                        "cost_volume_net.model."])
+def test_converter_detects_prefixes(dino, new_prefix):
+  sd = {new_prefix + k[len("model."):]: v for k, v in dino.vf.params.items()}
+  params, report = vit_dpt.convert_dinov2(sd)
+  assert report.unused == []
+  ref = common.flatten_tree(dino.params["vit"])
+  got = common.flatten_tree(params)
+  assert set(got) == set(ref)
+  for k in ref:
+    np.testing.assert_array_equal(got[k], ref[k])
+
+
+def test_dinov2_arch_read_from_weights(dino):
+  v = dino.vf.metadata["config"]["vit"]
+  arch = vit_dpt.dinov2_arch(dino.vf.params, "model.")
+  assert arch["embed_dim"] == v["embed_dim"] and arch["depth"] == v["depth"]
+  assert arch["mlp_ratio"] == v["mlp_ratio"]
+
+
+def test_converter_rejects_registers(dino):
+  sd = dict(dino.vf.params, **{"model.register_tokens": np.zeros((1, 4, 8), np.float32)})
+  with pytest.raises(ValueError, match="register"):
+    vit_dpt.convert_dinov2(sd)
+
+
+def test_converter_errors_name_the_key(dino):
+  sd = dict(dino.vf.params)
+  sd["model.blocks.3.attn.qkv.weight"] = sd["model.blocks.3.attn.qkv.weight"][:, :-1]
+  with pytest.raises(ValueError, match=r"blocks\.3\.attn\.qkv\.weight"):
+    vit_dpt.convert_mono_encoder(sd, template=dino.template)
+  sd = dict(dino.vf.params)
+  del sd["model.blocks.5.ls2.gamma"]
+  with pytest.raises(KeyError, match=r"blocks\.5\.ls2\.gamma"):
+    vit_dpt.convert_mono_encoder(sd, template=dino.template)
+
+
+def test_mono_encoder_rejects_sizes_not_multiple_of_16():
+  model = vit.MonoEncoder(8, 1, 2, layer_indices=(0,))
+  with pytest.raises(ValueError, match="multiples of 16"):
+    jax.eval_shape(model.init, jax.random.key(0), jnp.zeros((1, 40, 64, 3)))
+
+
+def test_pos_embed_unchanged_on_native_grid():
+  pos = jnp.asarray(np.random.default_rng(0).normal(size=(1, 1 + 37 * 37, 4)), jnp.float32)
+  assert vit.interpolate_pos_embed(pos, (37, 37)) is pos
+  out = vit.interpolate_pos_embed(pos, (6, 8))
+  assert out.shape == (1, 49, 4)
+  np.testing.assert_array_equal(np.asarray(out[:, 0]), np.asarray(pos[:, 0]))
+
+
+# --------------------------------------------------------------------------------------------
+# Block / attention mask.
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def block_fn():
+  block = vit.Block(8, 2)
+  x = jnp.asarray(np.random.default_rng(1).normal(size=(2, 5, 8)), jnp.float32)
+  variables = jax.jit(block.init)(jax.random.key(0), x)
+  return jax.jit(lambda x, m: block.apply(variables, x, m)), jax.jit(
+      lambda x: block.apply(variables, x)), x
+
+
+def test_block_mask_hides_keys(block_fn):
+  masked, unmasked, x = block_fn
+  key_valid = jnp.asarray([True, True, True, False, False])
+  mask = jnp.broadcast_to(key_valid[None, None, None, :], (2, 1, 5, 5))
+  y = masked(x, mask)
+  x2 = x.at[:, 3:].set(100.0)  # change only the masked tokens
+  y2 = masked(x2, mask)
+  np.testing.assert_allclose(np.asarray(y2[:, :3]), np.asarray(y[:, :3]), atol=1e-6)
+  assert np.abs(np.asarray(y2[:, 3:]) - np.asarray(y[:, 3:])).max() > 1.0
+  # An all-true mask is the unmasked block.
+  np.testing.assert_allclose(np.asarray(masked(x, jnp.ones((2, 1, 5, 5), bool))),
+                             np.asarray(unmasked(x)), atol=1e-6)
+
+
+def test_attention_rows_without_keys_are_zero():
+  rng = np.random.default_rng(2)
+  q, k, v = (jnp.asarray(rng.normal(size=(1, 3, 2, 4)), jnp.float32) for _ in range(3))
+  mask = jnp.asarray([[True, True, False], [False, False, False], [True, False, False]])
+  out = vit.dot_product_attention(q, k, v, mask=mask[None, None])
+  assert np.all(np.isfinite(np.asarray(out)))
+  np.testing.assert_array_equal(np.asarray(out[0, 1]), 0.0)
+  # Row 2 sees only key 0: its output is v[0].
+  np.testing.assert_allclose(np.asarray(out[0, 2]), np.asarray(v[0, 0]), atol=1e-6)
+
+
+# --------------------------------------------------------------------------------------------
+# The mono encoder inside the full model (same weights under `encoder.model.`).
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("path", FULL_FILES, ids=lambda p: p.stem)
+def test_mono_encoder_in_full_model(path):
+  vf = common.load_vector_file(path)
+  config = vf.metadata["config"]
+  model = _mono_encoder(config)
+  images = _nhwc(vf.inputs["cur_image"])
+  template = jax.eval_shape(model.init, jax.random.key(0), images)
+  sd = {k: v for k, v in vf.params.items() if k.startswith("encoder.")}
+  params, report = vit_dpt.convert_mono_encoder(sd, template=template)
+  assert report.unused == []
+  feats, _ = jax.jit(lambda p, x: model.apply({"params": p}, x))(params, images)
+  for (patch, cls), i in zip(feats, config["mono_intermediate_layers"]):
+    ref = vf.intermediates
+    np.testing.assert_allclose(np.asarray(patch), ref[f"mono_feats/layer{i:02d}/patch_tokens"],
+                               err_msg=f"layer{i:02d}", **FULL_TOL)
+    np.testing.assert_allclose(np.asarray(cls), ref[f"mono_feats/layer{i:02d}/cls_token"],
+                               err_msg=f"layer{i:02d} cls", **FULL_TOL)
