@@ -1,0 +1,640 @@
+"""The clip folder format (DESIGN §8): users' own clips, synthetic exports, DDAD/Waymo exports.
+
+Layout of one clip directory::
+
+  CLIP/clip.json          {"format": "drivemvs-clip/1", "frames": F, "image_size": [H, W],
+                           "fps": 10, "depth_scale": 256.0, ...extra metadata...}
+  CLIP/images/000000.png  8-bit RGB (.jpg/.jpeg allowed)
+  CLIP/intrinsics.txt     fx fy cx cy in pixels of images/: one line, or one line per frame
+  CLIP/poses.txt          one line per frame: 3x4 world_T_cam, row-major (KITTI odometry style)
+  CLIP/lidar/000000.npy   optional float32 [P,3|4] points (x y z [intensity]) in the LiDAR frame
+  CLIP/cam_T_lidar.txt    required with lidar/: 3x4 row-major
+  CLIP/depth/000000.png   optional ground truth: uint16, metres * depth_scale, 0 = invalid
+  CLIP/sky/000000.png     optional 8-bit mask (nonzero = sky)
+  CLIP/conditions.json    optional tags: {"frames": [tag per frame]} (a bare list or a single
+                          string for the whole clip are accepted too)
+
+Text files accept blank lines and '#' comments. Frame files are named by the zero-padded frame
+index (6 digits). `read_clip` validates the structure eagerly and decodes frames lazily;
+`validate_clip(..., check_files=True)` additionally decodes every file.
+
+The LiDAR frame is whatever the clip's calibration says; the synthetic world and KITTI use
+x forward, y left, z up.
+"""
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import math
+import os
+import pathlib
+from typing import Any, Iterable, Mapping, Sequence
+
+import cv2
+import numpy as np
+
+from drivemvs_jax.geometry import cameras
+
+CLIP_FORMAT = "drivemvs-clip/1"
+IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
+LIDAR_EXTENSIONS = (".npy", ".bin")
+DEFAULT_DEPTH_SCALE = 256.0
+
+_log = logging.getLogger(__name__)
+
+
+class ClipFormatError(ValueError):
+  """A clip folder does not follow the format; the message names the file and the expectation."""
+
+
+# ----------------------------------------------------------------------------------------------
+# Text and file helpers.
+# ----------------------------------------------------------------------------------------------
+
+
+def _frame_name(index: int) -> str:
+  return f"{index:06d}"
+
+
+def _parse_number_lines(path: pathlib.Path, width: int, what: str) -> np.ndarray:
+  """Reads a text file of whitespace-separated numbers: [N, width] float64."""
+  if not path.is_file():
+    raise ClipFormatError(f"{path}: missing ({what}).")
+  rows = []
+  with open(path, "r") as f:
+    for line_no, line in enumerate(f, start=1):
+      text = line.split("#", 1)[0].strip()
+      if not text:
+        continue
+      parts = text.replace(",", " ").split()
+      if len(parts) != width:
+        raise ClipFormatError(
+            f"{path}:{line_no}: expected {width} numbers ({what}), found {len(parts)}: {text!r}")
+      try:
+        values = [float(p) for p in parts]
+      except ValueError as e:
+        raise ClipFormatError(f"{path}:{line_no}: not a number in {text!r} ({what})") from e
+      if not all(math.isfinite(v) for v in values):
+        raise ClipFormatError(f"{path}:{line_no}: non-finite value in {text!r} ({what})")
+      rows.append(values)
+  if not rows:
+    raise ClipFormatError(f"{path}: empty, expected {what}.")
+  return np.asarray(rows, np.float64)
+
+
+def _rows_to_pose(rows: np.ndarray) -> np.ndarray:
+  """[N,12] row-major 3x4 -> [N,4,4]."""
+  poses = np.zeros((rows.shape[0], 4, 4), np.float64)
+  poses[:, :3, :4] = rows.reshape(-1, 3, 4)
+  poses[:, 3, 3] = 1.0
+  return poses
+
+
+def _pose_to_row(pose: np.ndarray) -> str:
+  return " ".join(f"{v:.9g}" for v in np.asarray(pose, np.float64)[:3, :4].reshape(-1))
+
+
+def _check_rotation(poses: np.ndarray, path: pathlib.Path) -> None:
+  """Raises if a 3x3 block is not a rotation (tolerance 1e-3, so 6-digit text files pass)."""
+  rot = poses[:, :3, :3]
+  err = np.abs(rot @ np.swapaxes(rot, -1, -2) - np.eye(3)).max(axis=(-1, -2))
+  det = np.linalg.det(rot)
+  bad = np.nonzero((err > 1e-3) | (det < 0.0))[0]
+  if bad.size:
+    i = int(bad[0])
+    raise ClipFormatError(
+        f"{path}: entry {i} is not a rigid transform (|R R^T - I| = {err[i]:.3g}, "
+        f"det R = {det[i]:.3g}); expected a 3x4 [R|t] with R a rotation.")
+
+
+def _list_frame_files(directory: pathlib.Path, extensions: Sequence[str]
+                      ) -> dict[int, pathlib.Path]:
+  """Maps frame index -> file for files named NNNNNN.ext in `directory`."""
+  files: dict[int, pathlib.Path] = {}
+  for entry in os.scandir(directory):
+    stem, ext = os.path.splitext(entry.name)
+    if ext.lower() not in extensions or not stem.isdigit():
+      continue
+    index = int(stem)
+    if index in files:
+      raise ClipFormatError(
+          f"{directory}: two files for frame {index}: {files[index].name} and {entry.name}")
+    files[index] = pathlib.Path(entry.path)
+  return files
+
+
+def _check_frame_files(directory: pathlib.Path, extensions: Sequence[str], num_frames: int,
+                       what: str) -> list[pathlib.Path]:
+  files = _list_frame_files(directory, extensions)
+  missing = [i for i in range(num_frames) if i not in files]
+  extra = sorted(i for i in files if i >= num_frames)
+  if missing or extra or len(files) != num_frames:
+    detail = []
+    if missing:
+      detail.append(f"missing {[_frame_name(i) for i in missing[:5]]}"
+                    + (" ..." if len(missing) > 5 else ""))
+    if extra:
+      detail.append(f"unexpected {[_frame_name(i) for i in extra[:5]]}")
+    raise ClipFormatError(
+        f"{directory}: frame count mismatch: clip.json says frames={num_frames} but found "
+        f"{len(files)} {what} files ({'; '.join(detail)}); expected 000000..{num_frames - 1:06d} "
+        f"with extension {'/'.join(extensions)}.")
+  return [files[i] for i in range(num_frames)]
+
+
+def _read_image_file(path: pathlib.Path, flags: int) -> np.ndarray:
+  data = np.fromfile(str(path), dtype=np.uint8) if path.is_file() else None
+  if data is None or data.size == 0:
+    raise ClipFormatError(f"{path}: missing or empty image file.")
+  img = cv2.imdecode(data, flags)
+  if img is None:
+    raise ClipFormatError(f"{path}: unreadable or truncated image.")
+  if path.suffix.lower() in (".jpg", ".jpeg") and not _jpeg_complete(data):
+    raise ClipFormatError(f"{path}: truncated JPEG (no end-of-image marker).")
+  return img
+
+
+def _jpeg_complete(data: np.ndarray) -> bool:
+  tail = data[-64:].tobytes()
+  return b"\xff\xd9" in tail
+
+
+def _check_png_complete(path: pathlib.Path) -> None:
+  """libpng may return partial rows for truncated files; a PNG must end with an IEND chunk."""
+  with open(path, "rb") as f:
+    f.seek(0, os.SEEK_END)
+    size = f.tell()
+    f.seek(max(0, size - 12))
+    tail = f.read()
+  if b"IEND" not in tail:
+    raise ClipFormatError(f"{path}: truncated PNG (no IEND chunk).")
+
+
+def read_rgb_image(path: pathlib.Path | str) -> np.ndarray:
+  """Reads an 8-bit image file as RGB uint8 [H,W,3] (gray and RGBA are converted)."""
+  path = pathlib.Path(path)
+  if path.suffix.lower() == ".png" and path.is_file():
+    _check_png_complete(path)
+  img = _read_image_file(path, cv2.IMREAD_UNCHANGED)
+  if img.dtype != np.uint8:
+    raise ClipFormatError(f"{path}: expected an 8-bit image, found dtype {img.dtype}.")
+  if img.ndim == 2:
+    return np.repeat(img[:, :, None], 3, axis=2)
+  if img.shape[2] == 4:
+    return cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
+  if img.shape[2] == 3:
+    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+  raise ClipFormatError(f"{path}: expected 1, 3 or 4 channels, found {img.shape[2]}.")
+
+
+def _read_lidar_file(path: pathlib.Path) -> np.ndarray:
+  if path.suffix.lower() == ".bin":
+    raw = np.fromfile(str(path), dtype=np.float32)
+    if raw.size % 4:
+      raise ClipFormatError(f"{path}: .bin LiDAR must hold float32 x y z intensity quadruples; "
+                            f"found {raw.size} floats.")
+    points = raw.reshape(-1, 4)
+  else:
+    try:
+      points = np.load(str(path), allow_pickle=False)
+    except (ValueError, OSError, EOFError) as e:
+      raise ClipFormatError(f"{path}: unreadable .npy LiDAR file ({e}).") from e
+  if points.ndim != 2 or points.shape[1] not in (3, 4):
+    raise ClipFormatError(f"{path}: expected LiDAR points [P,3|4], found shape {points.shape}.")
+  if points.shape[0] == 0:
+    raise ClipFormatError(f"{path}: empty LiDAR file (0 points); omit lidar/ or store points.")
+  points = points.astype(np.float32, copy=False)
+  if not np.all(np.isfinite(points)):
+    raise ClipFormatError(f"{path}: non-finite LiDAR coordinates.")
+  return points
+
+
+# ----------------------------------------------------------------------------------------------
+# Reading.
+# ----------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class ClipSequence:
+  """A validated clip folder with lazy per-frame decoding.
+
+  Attributes:
+    root: the clip directory.
+    image_hw: (H, W) of images/.
+    fps: frames per second.
+    depth_scale: depth PNG value per metre.
+    K: [F,3,3] float64 intrinsics per frame.
+    cam_T_world: [F,4,4] float64 extrinsics per frame (inverse of the stored world_T_cam).
+    cam_T_lidar: [4,4] float64 or None.
+    conditions: per-frame condition tags or None.
+    metadata: the whole clip.json dict.
+  """
+  root: pathlib.Path
+  image_hw: tuple[int, int]
+  fps: float
+  depth_scale: float
+  K: np.ndarray
+  cam_T_world: np.ndarray
+  cam_T_lidar: np.ndarray | None
+  conditions: list[str] | None
+  metadata: dict[str, Any]
+  image_files: list[pathlib.Path]
+  depth_files: list[pathlib.Path] | None
+  lidar_files: list[pathlib.Path] | None
+  sky_files: list[pathlib.Path] | None
+
+  def __len__(self) -> int:
+    return len(self.image_files)
+
+  def poses(self) -> np.ndarray:
+    """[F,4,4] float64 cam_T_world of every frame (no decoding)."""
+    return self.cam_T_world.copy()
+
+  @property
+  def has_depth(self) -> bool:
+    return self.depth_files is not None
+
+  @property
+  def has_lidar(self) -> bool:
+    return self.lidar_files is not None
+
+  @property
+  def has_sky(self) -> bool:
+    return self.sky_files is not None
+
+  def _check_index(self, i: int) -> int:
+    n = len(self)
+    if not -n <= i < n:
+      raise IndexError(f"{self.root}: frame {i} out of range for a clip of {n} frames.")
+    return i % n
+
+  def image(self, i: int) -> np.ndarray:
+    """RGB uint8 [H,W,3] of frame i."""
+    i = self._check_index(i)
+    img = read_rgb_image(self.image_files[i])
+    if img.shape[:2] != self.image_hw:
+      raise ClipFormatError(f"{self.image_files[i]}: image size {img.shape[:2]} differs from "
+                            f"clip.json image_size {list(self.image_hw)}.")
+    return img
+
+  def depth(self, i: int) -> np.ndarray:
+    """Ground-truth depth float32 [H,W] metres (0 invalid) of frame i."""
+    i = self._check_index(i)
+    if self.depth_files is None:
+      raise KeyError(f"{self.root}: clip has no depth/.")
+    path = self.depth_files[i]
+    _check_png_complete(path)
+    raw = _read_image_file(path, cv2.IMREAD_UNCHANGED)
+    if raw.dtype != np.uint16 or raw.ndim != 2:
+      raise ClipFormatError(f"{path}: expected a single-channel uint16 depth PNG, found "
+                            f"dtype {raw.dtype} shape {raw.shape}.")
+    if raw.shape != self.image_hw:
+      raise ClipFormatError(f"{path}: depth size {raw.shape} differs from image_size "
+                            f"{list(self.image_hw)}.")
+    return (raw.astype(np.float32) / np.float32(self.depth_scale)).astype(np.float32)
+
+  def sky(self, i: int) -> np.ndarray:
+    """Sky mask bool [H,W] of frame i."""
+    i = self._check_index(i)
+    if self.sky_files is None:
+      raise KeyError(f"{self.root}: clip has no sky/.")
+    path = self.sky_files[i]
+    _check_png_complete(path)
+    raw = _read_image_file(path, cv2.IMREAD_GRAYSCALE)
+    if raw.shape != self.image_hw:
+      raise ClipFormatError(f"{path}: sky mask size {raw.shape} differs from image_size "
+                            f"{list(self.image_hw)}.")
+    return raw > 127
+
+  def lidar(self, i: int) -> np.ndarray:
+    """LiDAR points float32 [P,3|4] in the LiDAR frame of frame i."""
+    i = self._check_index(i)
+    if self.lidar_files is None:
+      raise KeyError(f"{self.root}: clip has no lidar/.")
+    return _read_lidar_file(self.lidar_files[i])
+
+  def frame(self, i: int) -> dict[str, Any]:
+    """Decodes frame i.
+
+    Returns:
+      dict with `image` uint8 [H,W,3] RGB, `K` float64 [3,3], `cam_T_world` float64 [4,4],
+      `index` int, and when the clip has them: `depth` float32 [H,W] metres (0 invalid),
+      `sky` bool [H,W], `lidar_points` float32 [P,3|4] (LiDAR frame), `cam_T_lidar` float64
+      [4,4], `condition` str.
+    """
+    i = self._check_index(i)
+    out: dict[str, Any] = {
+        "index": i,
+        "image": self.image(i),
+        "K": self.K[i].copy(),
+        "cam_T_world": self.cam_T_world[i].copy(),
+    }
+    if self.depth_files is not None:
+      out["depth"] = self.depth(i)
+    if self.sky_files is not None:
+      out["sky"] = self.sky(i)
+    if self.lidar_files is not None:
+      out["lidar_points"] = self.lidar(i)
+      out["cam_T_lidar"] = self.cam_T_lidar.copy()
+    if self.conditions is not None:
+      out["condition"] = self.conditions[i]
+    return out
+
+  def __getitem__(self, i: int) -> dict[str, Any]:
+    return self.frame(i)
+
+
+def _load_clip_json(root: pathlib.Path) -> dict[str, Any]:
+  path = root / "clip.json"
+  if not root.is_dir():
+    raise ClipFormatError(f"{root}: not a directory (expected a clip folder).")
+  if not path.is_file():
+    raise ClipFormatError(f"{path}: missing; a clip folder needs clip.json with "
+                          f'{{"format": "{CLIP_FORMAT}", "frames": F, "image_size": [H, W]}}.')
+  try:
+    meta = json.loads(path.read_text())
+  except json.JSONDecodeError as e:
+    raise ClipFormatError(f"{path}: invalid JSON ({e}).") from e
+  if not isinstance(meta, dict):
+    raise ClipFormatError(f"{path}: expected a JSON object, found {type(meta).__name__}.")
+  if meta.get("format") != CLIP_FORMAT:
+    raise ClipFormatError(f'{path}: "format" must be "{CLIP_FORMAT}", found '
+                          f'{meta.get("format")!r}.')
+  frames = meta.get("frames")
+  if not isinstance(frames, int) or isinstance(frames, bool) or frames < 1:
+    raise ClipFormatError(f'{path}: "frames" must be a positive integer, found {frames!r}.')
+  size = meta.get("image_size")
+  if (not isinstance(size, (list, tuple)) or len(size) != 2
+      or not all(isinstance(s, int) and s > 0 for s in size)):
+    raise ClipFormatError(f'{path}: "image_size" must be [H, W] positive integers, found {size!r}.')
+  for key, default in (("fps", 10.0), ("depth_scale", DEFAULT_DEPTH_SCALE)):
+    value = meta.get(key, default)
+    if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+      raise ClipFormatError(f'{path}: "{key}" must be a positive number, found {value!r}.')
+  return meta
+
+
+def _load_conditions(root: pathlib.Path, num_frames: int) -> list[str] | None:
+  path = root / "conditions.json"
+  if not path.exists():
+    return None
+  try:
+    data = json.loads(path.read_text())
+  except json.JSONDecodeError as e:
+    raise ClipFormatError(f"{path}: invalid JSON ({e}).") from e
+  if isinstance(data, dict):
+    data = data.get("frames", data.get("condition"))
+  if isinstance(data, str):
+    return [data] * num_frames
+  if (not isinstance(data, list) or len(data) != num_frames
+      or not all(isinstance(x, str) for x in data)):
+    raise ClipFormatError(f'{path}: expected {{"frames": [{num_frames} strings]}}, a list of '
+                          f"{num_frames} strings or one string.")
+  return list(data)
+
+
+def read_clip(clip_dir: str | os.PathLike, check_files: bool = False) -> ClipSequence:
+  """Opens and validates a clip folder; frames decode lazily via `ClipSequence.frame(i)`.
+
+  Args:
+    clip_dir: the clip directory.
+    check_files: also decode every image/depth/sky/LiDAR file now (slow for long clips).
+
+  Raises:
+    ClipFormatError: naming the offending file and what was expected.
+  """
+  root = pathlib.Path(clip_dir)
+  meta = _load_clip_json(root)
+  num_frames = int(meta["frames"])
+  image_hw = (int(meta["image_size"][0]), int(meta["image_size"][1]))
+
+  images_dir = root / "images"
+  if not images_dir.is_dir():
+    raise ClipFormatError(f"{images_dir}: missing (expected {num_frames} images).")
+  image_files = _check_frame_files(images_dir, IMAGE_EXTENSIONS, num_frames, "image")
+
+  intr_path = root / "intrinsics.txt"
+  intr = _parse_number_lines(intr_path, 4, "fx fy cx cy")
+  if intr.shape[0] == 1:
+    intr = np.repeat(intr, num_frames, axis=0)
+  elif intr.shape[0] != num_frames:
+    raise ClipFormatError(f"{intr_path}: expected 1 or {num_frames} lines (frames in clip.json), "
+                          f"found {intr.shape[0]}.")
+  if np.any(intr[:, :2] <= 0):
+    raise ClipFormatError(f"{intr_path}: focal lengths must be positive.")
+  K = np.zeros((num_frames, 3, 3), np.float64)
+  K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2] = intr.T
+  K[:, 2, 2] = 1.0
+
+  poses_path = root / "poses.txt"
+  rows = _parse_number_lines(poses_path, 12, "3x4 world_T_cam row-major")
+  if rows.shape[0] != num_frames:
+    raise ClipFormatError(f"{poses_path}: frame count mismatch: expected {num_frames} lines "
+                          f"(frames in clip.json), found {rows.shape[0]}.")
+  world_T_cam = _rows_to_pose(rows)
+  _check_rotation(world_T_cam, poses_path)
+  cam_T_world = cameras.invert_pose(world_T_cam)
+
+  lidar_files = None
+  cam_T_lidar = None
+  lidar_dir = root / "lidar"
+  calib_path = root / "cam_T_lidar.txt"
+  if lidar_dir.is_dir():
+    if not calib_path.is_file():
+      raise ClipFormatError(f"{calib_path}: missing; it is required when lidar/ exists "
+                            "(one line: 3x4 cam_T_lidar row-major).")
+    lidar_files = _check_frame_files(lidar_dir, LIDAR_EXTENSIONS, num_frames, "LiDAR")
+    calib = _parse_number_lines(calib_path, 12, "3x4 cam_T_lidar row-major")
+    if calib.shape[0] != 1:
+      raise ClipFormatError(f"{calib_path}: expected exactly one line, found {calib.shape[0]}.")
+    cam_T_lidar_arr = _rows_to_pose(calib)
+    _check_rotation(cam_T_lidar_arr, calib_path)
+    cam_T_lidar = cam_T_lidar_arr[0]
+
+  depth_files = None
+  if (root / "depth").is_dir():
+    depth_files = _check_frame_files(root / "depth", (".png",), num_frames, "depth")
+  sky_files = None
+  if (root / "sky").is_dir():
+    sky_files = _check_frame_files(root / "sky", (".png",), num_frames, "sky")
+
+  seq = ClipSequence(
+      root=root, image_hw=image_hw, fps=float(meta.get("fps", 10.0)),
+      depth_scale=float(meta.get("depth_scale", DEFAULT_DEPTH_SCALE)), K=K,
+      cam_T_world=cam_T_world, cam_T_lidar=cam_T_lidar,
+      conditions=_load_conditions(root, num_frames), metadata=meta, image_files=image_files,
+      depth_files=depth_files, lidar_files=lidar_files, sky_files=sky_files)
+  # Always decode the first image: a wrong image_size is the most common authoring mistake.
+  seq.image(0)
+  if check_files:
+    for i in range(num_frames):
+      seq.frame(i)
+  return seq
+
+
+def validate_clip(clip_dir: str | os.PathLike, check_files: bool = True) -> None:
+  """Raises ClipFormatError describing the first problem in a clip folder; returns None if valid."""
+  read_clip(clip_dir, check_files=check_files)
+
+
+# ----------------------------------------------------------------------------------------------
+# Writing.
+# ----------------------------------------------------------------------------------------------
+
+
+def _as_pose(value: Any, what: str) -> np.ndarray:
+  pose = np.asarray(value, np.float64)
+  if pose.shape == (3, 4):
+    pose = np.concatenate([pose, [[0.0, 0.0, 0.0, 1.0]]], axis=0)
+  if pose.shape != (4, 4) or not np.all(np.isfinite(pose)):
+    raise ValueError(f"{what}: expected a finite [4,4] (or [3,4]) pose, found shape {pose.shape}.")
+  return pose
+
+
+def _remove_clip_files(root: pathlib.Path) -> None:
+  """Deletes the files a previous clip left in `root` (only names this format uses)."""
+  for name in ("clip.json", "intrinsics.txt", "poses.txt", "cam_T_lidar.txt", "conditions.json"):
+    if (root / name).is_file():
+      (root / name).unlink()
+  for sub, exts in (("images", IMAGE_EXTENSIONS), ("depth", (".png",)), ("sky", (".png",)),
+                    ("lidar", LIDAR_EXTENSIONS)):
+    if (root / sub).is_dir():
+      for path in _list_frame_files(root / sub, exts).values():
+        path.unlink()
+      if sub != "images" and not any((root / sub).iterdir()):
+        (root / sub).rmdir()
+
+
+def write_clip(out_dir: str | os.PathLike, frames: Iterable[Mapping[str, Any]], *,
+               cam_T_lidar: np.ndarray | None = None, fps: float = 10.0,
+               depth_scale: float = DEFAULT_DEPTH_SCALE, image_ext: str = ".png",
+               metadata: Mapping[str, Any] | None = None, overwrite: bool = False,
+               progress: Any = None) -> pathlib.Path:
+  """Writes frames into a clip folder (clip.json is written last, so a crash leaves no valid clip).
+
+  Args:
+    out_dir: the clip directory to create.
+    frames: iterable of dicts with `image` uint8 [H,W,3] RGB (float in [0,1] accepted), `K`
+      [3,3], `cam_T_world` [4,4]; optional `depth` float [H,W] metres (0 invalid), `sky` bool
+      [H,W], `lidar_points` float32 [P,3|4] in the LiDAR frame (needs cam_T_lidar), `cam_T_lidar`
+      [4,4], `condition` str. Optional keys must be present in every frame or in none.
+    cam_T_lidar: [4,4] calibration; otherwise taken from the frames (must be equal in all).
+    fps: frames per second.
+    depth_scale: depth PNG value per metre; depths above 65535/depth_scale are stored as invalid.
+    image_ext: ".png" or ".jpg".
+    metadata: extra clip.json fields (e.g. source, seed).
+    overwrite: allow writing into an existing non-empty directory.
+    progress: optional callable(n) or tqdm-like object with update(n), called per frame.
+
+  Returns:
+    The clip directory.
+  """
+  root = pathlib.Path(out_dir)
+  if image_ext not in IMAGE_EXTENSIONS:
+    raise ValueError(f"image_ext must be one of {IMAGE_EXTENSIONS}, found {image_ext!r}.")
+  if root.exists() and any(root.iterdir()) and not overwrite:
+    raise FileExistsError(f"{root}: exists and is not empty (pass overwrite=True).")
+  (root / "images").mkdir(parents=True, exist_ok=True)
+  if overwrite:
+    _remove_clip_files(root)
+
+  intrinsics: list[np.ndarray] = []
+  pose_lines: list[str] = []
+  conditions: list[str] = []
+  optional_keys: set[str] | None = None
+  calib = None if cam_T_lidar is None else _as_pose(cam_T_lidar, "cam_T_lidar")
+  image_hw = None
+  max_depth = 65535.0 / depth_scale
+  num = 0
+  for i, fr in enumerate(frames):
+    name = _frame_name(i)
+    keys = {k for k in ("depth", "sky", "lidar_points", "condition") if fr.get(k) is not None}
+    if optional_keys is None:
+      optional_keys = keys
+    elif keys != optional_keys:
+      raise ValueError(f"frame {i}: optional keys {sorted(keys)} differ from frame 0's "
+                       f"{sorted(optional_keys)}; all frames must carry the same ones.")
+    img = np.asarray(fr["image"])
+    if img.dtype != np.uint8:
+      if not np.issubdtype(img.dtype, np.floating):
+        raise ValueError(f"frame {i} image: expected uint8 or float in [0,1], found {img.dtype}.")
+      img = (np.clip(img, 0.0, 1.0) * 255.0 + 0.5).astype(np.uint8)
+    if img.ndim != 3 or img.shape[2] != 3:
+      raise ValueError(f"frame {i} image: expected [H,W,3] RGB, found shape {img.shape}.")
+    if image_hw is None:
+      image_hw = img.shape[:2]
+    elif img.shape[:2] != image_hw:
+      raise ValueError(f"frame {i} image: size {img.shape[:2]} differs from frame 0's {image_hw}.")
+    params = [cv2.IMWRITE_JPEG_QUALITY, 95] if image_ext != ".png" else []
+    if not cv2.imwrite(str(root / "images" / (name + image_ext)),
+                       cv2.cvtColor(img, cv2.COLOR_RGB2BGR), params):
+      raise OSError(f"{root / 'images' / (name + image_ext)}: cv2.imwrite failed.")
+
+    K = np.asarray(fr["K"], np.float64)
+    if K.shape != (3, 3) or not np.all(np.isfinite(K)):
+      raise ValueError(f"frame {i} K: expected finite [3,3], found shape {K.shape}.")
+    intrinsics.append(np.array([K[0, 0], K[1, 1], K[0, 2], K[1, 2]]))
+    cam_T_world = _as_pose(fr["cam_T_world"], f"frame {i} cam_T_world")
+    pose_lines.append(_pose_to_row(cameras.invert_pose(cam_T_world)))
+
+    if "depth" in keys:
+      depth = np.asarray(fr["depth"], np.float64)
+      if depth.shape != image_hw:
+        raise ValueError(f"frame {i} depth: expected shape {image_hw}, found {depth.shape}.")
+      valid = np.isfinite(depth) & (depth > 0)
+      too_far = valid & (depth > max_depth)
+      if too_far.any():
+        _log.warning("frame %d: %d depth values above %.1f m stored as invalid", i,
+                     int(too_far.sum()), max_depth)
+      raw = np.where(valid & ~too_far, np.round(depth * depth_scale), 0.0)
+      (root / "depth").mkdir(exist_ok=True)
+      cv2.imwrite(str(root / "depth" / (name + ".png")), raw.astype(np.uint16))
+    if "sky" in keys:
+      sky = np.asarray(fr["sky"]).astype(bool)
+      if sky.shape != image_hw:
+        raise ValueError(f"frame {i} sky: expected shape {image_hw}, found {sky.shape}.")
+      (root / "sky").mkdir(exist_ok=True)
+      cv2.imwrite(str(root / "sky" / (name + ".png")), sky.astype(np.uint8) * 255)
+    if "lidar_points" in keys:
+      points = np.asarray(fr["lidar_points"], np.float32)
+      if points.ndim != 2 or points.shape[1] not in (3, 4) or points.shape[0] == 0:
+        raise ValueError(f"frame {i} lidar_points: expected non-empty [P,3|4], found "
+                         f"{points.shape}.")
+      if fr.get("cam_T_lidar") is not None:
+        frame_calib = _as_pose(fr["cam_T_lidar"], f"frame {i} cam_T_lidar")
+        if calib is None:
+          calib = frame_calib
+        elif not np.allclose(calib, frame_calib, atol=1e-9):
+          raise ValueError(f"frame {i} cam_T_lidar differs from the clip's; the clip folder "
+                           "holds one calibration.")
+      (root / "lidar").mkdir(exist_ok=True)
+      np.save(root / "lidar" / (name + ".npy"), points)
+    if "condition" in keys:
+      conditions.append(str(fr["condition"]))
+    num += 1
+    if progress is not None:
+      (progress.update if hasattr(progress, "update") else progress)(1)
+
+  if num == 0:
+    raise ValueError("write_clip: no frames given.")
+  if optional_keys and "lidar_points" in optional_keys and calib is None:
+    raise ValueError("write_clip: lidar_points given but no cam_T_lidar (argument or frame key).")
+
+  intr = np.stack(intrinsics)
+  with open(root / "intrinsics.txt", "w") as f:
+    rows = intr[:1] if np.all(intr == intr[:1]) else intr
+    for row in rows:
+      f.write(" ".join(f"{v:.9g}" for v in row) + "\n")
+  with open(root / "poses.txt", "w") as f:
+    f.write("\n".join(pose_lines) + "\n")
+  if calib is not None and optional_keys and "lidar_points" in optional_keys:
+    with open(root / "cam_T_lidar.txt", "w") as f:
+      f.write(_pose_to_row(calib) + "\n")
+  if conditions:
+    (root / "conditions.json").write_text(json.dumps({"frames": conditions}))
+  meta = dict(metadata or {})
+  meta.update({"format": CLIP_FORMAT, "frames": num, "image_size": [int(image_hw[0]),
+               int(image_hw[1])], "fps": float(fps), "depth_scale": float(depth_scale)})
+  (root / "clip.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
+  return root
