@@ -1,0 +1,64 @@
+"""Throughput of the training data pipeline (batches/second) at two sizes, 1 and 2 workers.
+
+  python bench/data_pipeline.py            # tiny (64x96, T=2, N=2) and 640x480 (T=4, N=2)
+  python bench/data_pipeline.py --source clip --root /path/to/clips
+
+Uses the default synthetic-world source unless `--source clip --root` is given. Prints a table;
+timings are wall-clock after a warm-up batch (worker spawn excluded) and vary with the machine.
+"""
+
+from __future__ import annotations
+
+import argparse
+import gc
+import time
+
+from drivemvs_jax.data import config as config_lib
+from drivemvs_jax.data import pipeline
+
+SIZES = {"tiny": ((64, 96), 2, 2), "640x480": ((480, 640), 4, 2)}
+
+
+def bench_one(cfg, batches: int) -> float:
+  """Batches per second of `batches` training batches after one warm-up batch."""
+  it = pipeline.make_iterator(cfg, "train", seed=0)
+  next(it)
+  start = time.perf_counter()
+  for _ in range(batches):
+    next(it)
+  rate = batches / (time.perf_counter() - start)
+  del it
+  gc.collect()
+  return rate
+
+
+def main(argv=None) -> None:
+  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  parser.add_argument("--source", default="synthetic", choices=("synthetic", "clip"))
+  parser.add_argument("--root", default="")
+  parser.add_argument("--batches", type=int, default=8)
+  parser.add_argument("--batch_size", type=int, default=2)
+  parser.add_argument("--sizes", default="tiny,640x480")
+  parser.add_argument("--workers", default="1,2")
+  args = parser.parse_args(argv)
+  print(f"{'size':10s} {'T':>2s} {'N':>2s} {'B':>2s} {'workers':>7s} {'batches/s':>10s}")
+  for size in args.sizes.split(","):
+    hw, T, N = SIZES[size]
+    for workers in (int(w) for w in args.workers.split(",")):
+      cfg = config_lib.default_data_config()
+      if args.source == "clip":
+        cfg.sources = {"clip": config_lib.source_config("clip", root=args.root)}
+      else:
+        cfg.sources.synthetic.image_hw = hw
+        cfg.sources.synthetic.num_frames = max(4 * T, 16)
+      cfg.image_hw = hw
+      cfg.frames_per_clip, cfg.num_sources = T, N
+      cfg.batch_size = args.batch_size
+      cfg.worker_count = workers
+      rate = bench_one(cfg, args.batches)
+      print(f"{size:10s} {T:2d} {N:2d} {args.batch_size:2d} {workers:7d} {rate:10.2f}",
+            flush=True)
+
+
+if __name__ == "__main__":
+  main()

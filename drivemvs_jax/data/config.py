@@ -1,0 +1,129 @@
+"""The data-config schema (one ml_collections ConfigDict builder, embedded by configs/*.py).
+
+`default_data_config()` is the single place that names every knob of the data pipeline; the
+training configs embed it as `config.data` and override fields. The default is the built-in
+synthetic driving world, so nothing has to be downloaded.
+
+Sources live in a dict keyed by a free name (so they can be overridden from the command line,
+`--config.data.sources.synthetic.weight=0.5`); each entry's `reader` picks the dataset reader
+in `drivemvs_jax.data.sources` (registry `READERS`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import ml_collections
+
+from drivemvs_jax.geometry import lidar
+
+# Seed ranges of the synthetic world. Train and held-out eval scenes come from disjoint seed
+# ranges, defined only here so that training can never see an evaluation scene.
+SYNTHETIC_TRAIN_SEED_BASE = 0
+SYNTHETIC_EVAL_SEED_BASE = 1_000_000
+SYNTHETIC_SEED_RANGE = 1_000_000  # each split owns [base, base + range)
+
+# Conditions of the synthetic world (the eval split has one subset per condition).
+SYNTHETIC_CONDITIONS = ("day", "dark", "rain", "static")
+
+
+def source_config(reader: str, root: str = "", weight: float = 1.0, **overrides
+                  ) -> ml_collections.ConfigDict:
+  """One data source: which reader, where, how often it is drawn, how prompts are made.
+
+  Fields:
+    reader: key of `drivemvs_jax.data.sources.READERS` (synthetic, clip, vkitti2, tartanair,
+      tartanground, mvssynth, kitti_raw, ddad, waymo).
+    root: dataset root on disk ('' for synthetic).
+    weight: relative sampling weight in the training mixture.
+    prompt: 'lidar' (project the frame's real LiDAR sweep), 'synthesize' (virtual LiDAR from
+      dense GT depth, training sets without LiDAR) or 'auto' (lidar when the frame has one).
+    beams: keep this many beams of the real sweep (by elevation; KITTI 16, DDAD 16, Waymo 8);
+      0 keeps all.
+    source_beams: beams of the physical sensor (64 for KITTI's HDL-64E).
+    gt: 'depth' (the reader's dense depth) or 'lidar' (single-frame LiDAR projected into the
+      reference view at the output resolution, as the paper evaluates on KITTI).
+    scenes: optional tuple of scene-id prefixes to keep ('' = all).
+    cameras: reader-specific camera selection (VKITTI2 (0, 1); TartanAir ('left',)).
+    num_sequences / num_frames / image_hw / conditions: synthetic world only (per split).
+  """
+  cfg = ml_collections.ConfigDict()
+  cfg.reader = reader
+  cfg.root = root
+  cfg.weight = float(weight)
+  cfg.prompt = "auto"
+  cfg.beams = 0
+  cfg.source_beams = 64
+  cfg.gt = "depth"
+  cfg.scenes = ()
+  cfg.cameras = ()
+  # Synthetic world.
+  cfg.num_sequences = 8
+  cfg.num_frames = 24
+  cfg.image_hw = (96, 128)
+  cfg.conditions = SYNTHETIC_CONDITIONS
+  cfg.update(overrides)
+  return cfg
+
+
+def default_data_config() -> ml_collections.ConfigDict:
+  """The data pipeline's full schema with the tiny synthetic-world defaults."""
+  cfg = ml_collections.ConfigDict()
+
+  cfg.sources = ml_collections.ConfigDict()
+  cfg.sources.synthetic = source_config("synthetic", weight=1.0)
+  # Sources for the 'eval' split (same schema); empty means "use `sources`".
+  cfg.eval_sources = ml_collections.ConfigDict()
+
+  # Geometry of a sample.
+  cfg.image_hw = (64, 96)        # (H, W) of every view in the batch
+  cfg.frames_per_clip = 2        # T
+  cfg.num_sources = 2            # N (views per frame V = N + 1)
+  cfg.frame_stride = 1           # reference frames t and t+1 of a clip are this far apart
+  cfg.clip_step = 1              # first reference frames of consecutive clips (train)
+  cfg.eval_clip_step = 0         # 0: non-overlapping clips in eval (T * frame_stride)
+
+  # Source-view selection (MVSAnywhere / DeepVideoMVS keyframe rule, REFERENCE §12).
+  cfg.tuples = ml_collections.ConfigDict()
+  cfg.tuples.keyframe_distance = 0.1     # combined pose distance for a new keyframe
+  cfg.tuples.optimal_t = 0.15            # metres
+  cfg.tuples.optimal_r = 0.0
+  cfg.tuples.window = 30                 # candidate frames each side of the reference
+  cfg.tuples.use_future = True           # offline: frames after the reference are candidates
+  cfg.tuples.pad_with_nonkeyframes = True  # static ego: fill with the nearest frames
+
+  # Batching and loading.
+  cfg.batch_size = 2             # global; per process = batch_size // process_count
+  cfg.worker_count = 0           # Grain worker processes (0 = in the main process)
+  cfg.worker_buffer_size = 2
+  cfg.frame_cache_size = 64      # per-worker LRU cache of decoded frames
+  cfg.shuffle = True             # train split only
+  cfg.num_epochs = 0             # train: 0 = repeat forever
+  cfg.seed = 0
+  cfg.on_bad_data = "raise"      # 'raise' | 'skip' (log and draw another record)
+  cfg.max_skips = 16             # consecutive bad records before giving up even with 'skip'
+
+  # Augmentation (train split only).
+  cfg.crop_scale = (0.75, 1.0)   # random-resized-crop area range at the output aspect
+  cfg.flip_prob = 0.5
+  cfg.color_aug = ml_collections.ConfigDict()
+  cfg.color_aug.enabled = True
+  cfg.color_aug.brightness = 0.2
+  cfg.color_aug.contrast = 0.2
+  cfg.color_aug.saturation = 0.2
+  cfg.color_aug.hue = 0.2        # fraction of a full turn (kornia ColorJiggle convention)
+
+  # Prompt availability per clip: all views / reference only / sources only (DESIGN §6).
+  cfg.prompt_availability = (0.5, 0.25, 0.25)
+  # Knobs passed through to geometry.lidar.synthesize_lidar_from_depth (virtual LiDAR);
+  # the defaults are LidarSynthesisConfig's, so the two never drift apart.
+  cfg.prompt_synthesis = ml_collections.ConfigDict(
+      dataclasses.asdict(lidar.LidarSynthesisConfig()))
+
+  # Depth range (DESIGN §6).
+  cfg.depth_range = ml_collections.ConfigDict()
+  cfg.depth_range.train = "gt"          # 'gt': min*U[0.5,1), max*U[1,2) of the clip's GT
+  cfg.depth_range.eval = "prompt"       # 'prompt': (0.5 q02, 2 q98) of the prompts, clamped
+  cfg.depth_range.clamp = (0.5, 250.0)
+  cfg.depth_range.fixed = (0.5, 100.0)  # fallback when no GT / no prompt exists
+  return cfg

@@ -1,0 +1,200 @@
+"""The Grain input pipeline: records -> shuffle/mix -> shard -> load+transform -> batch -> prefetch.
+
+    per source s:  MapDataset.range(num_clips_s).shuffle(seed_s).repeat()      (train)
+    mixture:       MapDataset.mix(sources, weights)                          (train; eval: concat)
+    load:          .random_map(ClipLoader)   one generator per *global* record index, so a
+                   record's augmentation never depends on process_count or worker_count
+    shard:         [process_index::process_count]
+    batch:         .batch(global_batch // process_count) on the MapDataset, before
+                   to_iter_dataset, so worker processes yield the same batches in the same order
+    iterate:       .to_iter_dataset(ReadOptions) (+ .mp_prefetch(num_workers))
+
+`make_iterator(...)` returns the Grain iterator; `get_state()` / `set_state()` resume exactly
+(bit-equal batches), also with worker processes. Batches are dicts of numpy arrays (DESIGN §3)
+plus host-side metadata under `meta`; `split_batch` separates the two.
+"""
+
+from __future__ import annotations
+
+import collections
+import logging
+from typing import Any
+
+import grain
+import numpy as np
+
+from drivemvs_jax.data import sources as sources_lib
+from drivemvs_jax.data import transforms
+from drivemvs_jax.data import tuples
+from drivemvs_jax.data.sources import base
+
+META_KEY = "meta"
+SPLITS = ("train", "eval")
+
+_log = logging.getLogger(__name__)
+
+
+def split_batch(batch: dict[str, Any]) -> tuple[dict[str, np.ndarray], dict[str, Any]]:
+  """(arrays for the device, host-side metadata)."""
+  arrays = {k: v for k, v in batch.items() if k != META_KEY}
+  return arrays, dict(batch.get(META_KEY, {}))
+
+
+def _source_configs(data_cfg, split: str) -> list[tuple[str, Any]]:
+  cfgs = data_cfg.sources
+  if split == "eval" and len(data_cfg.eval_sources):
+    cfgs = data_cfg.eval_sources
+  items = sorted(cfgs.items())
+  if not items:
+    raise ValueError(f"data config: no sources for split {split!r}")
+  return items
+
+
+class ClipLoader:
+  """Loads and transforms one record `(source, clip)`; picklable for worker processes.
+
+  Holds every source's sequences and clips, and a per-process LRU cache of decoded frames
+  (tuples of neighbouring clips share most frames).
+  """
+
+  def __init__(self, data_cfg, split: str, entries: list[dict[str, Any]]):
+    self.data_cfg = data_cfg
+    self.split = split
+    self.train = split == "train"
+    self.entries = entries
+    self.synth_cfg = transforms.synthesis_config(data_cfg.prompt_synthesis)
+    self._cache: collections.OrderedDict = collections.OrderedDict()
+
+  def __getstate__(self):
+    state = dict(self.__dict__)
+    state["_cache"] = collections.OrderedDict()
+    return state
+
+  def _frame(self, s: int, q: int, i: int) -> base.Frame:
+    key = (s, q, i)
+    if key in self._cache:
+      self._cache.move_to_end(key)
+      return self._cache[key]
+    seq = self.entries[s]["sequences"][q]
+    frame = seq.frame(int(i))
+    image = frame.get("image")
+    if image is None or not np.any(image):
+      raise base.DataError(f"{seq.frame_name(int(i))}: image is missing or all zero")
+    self._cache[key] = frame
+    while len(self._cache) > max(int(self.data_cfg.frame_cache_size), 1):
+      self._cache.popitem(last=False)
+    return frame
+
+  def load(self, s: int, c: int, rng: np.random.Generator) -> dict[str, Any]:
+    """The sample of clip `c` of source `s` (raises bad-data errors naming the file)."""
+    entry = self.entries[s]
+    q, clip = entry["clips"][c]
+    seq = entry["sequences"][q]
+    ids = clip.view_ids()
+    frames = [[self._frame(s, q, i) for i in row] for row in ids]
+    names = [[seq.frame_name(int(i)) for i in row] for row in ids]
+    sample = transforms.build_sample(frames, clip.view_valid(), self.data_cfg, entry["cfg"],
+                                     rng, self.train, seq.lidar_beams, names,
+                                     synth_cfg=self.synth_cfg)
+    condition = str(frames[0][0].get("condition", "") or "")
+    sample[META_KEY] = {
+        "source": np.array(entry["name"]), "scene": np.array(seq.scene_id),
+        "frame_ids": ids.astype(np.int32), "condition": np.array(condition),
+        "clip": np.int64(c), "flip": sample.pop("meta_flip"),
+        "prompt_views": sample.pop("meta_avail"),
+    }
+    return sample
+
+  def __call__(self, record, rng: np.random.Generator) -> dict[str, Any]:
+    s, c = int(record[0]), int(record[1])
+    skip = self.data_cfg.on_bad_data == "skip"
+    for attempt in range(int(self.data_cfg.max_skips) + 1):
+      try:
+        return self.load(s, c, rng)
+      except sources_lib.BAD_DATA_ERRORS as e:
+        entry = self.entries[s]
+        where = f"source {entry['name']!r} clip {c}"
+        if not skip:
+          raise base.DataError(f"{e} [while loading {where}; set data.on_bad_data='skip' to "
+                               "skip bad records]") from e
+        _log.warning("skipping bad record (%s): %s", where, e)
+        c = int(rng.integers(len(entry["clips"])))
+    raise base.DataError(f"{self.data_cfg.max_skips + 1} consecutive bad records in source "
+                         f"{self.entries[s]['name']!r}; giving up")
+
+
+def build_entries(data_cfg, split: str) -> list[dict[str, Any]]:
+  """Per source: name, config, sequences and clips `[(sequence index, Clip)]`."""
+  if split not in SPLITS:
+    raise ValueError(f"split {split!r}: expected one of {SPLITS}")
+  T, N = int(data_cfg.frames_per_clip), int(data_cfg.num_sources)
+  stride = int(data_cfg.frame_stride)
+  step = int(data_cfg.clip_step) if split == "train" else (
+      int(data_cfg.eval_clip_step) or T * stride)
+  entries = []
+  for name, src_cfg in _source_configs(data_cfg, split):
+    sequences = sources_lib.open_source(src_cfg, split)
+    clips = []
+    for q, seq in enumerate(sequences):
+      for clip in tuples.make_clips(seq.poses(), T, N, stride, step, data_cfg.tuples):
+        clips.append((q, clip))
+    if not clips:
+      raise ValueError(f"data source {name!r}: no clips of T={T} frames at stride {stride} "
+                       f"in {len(sequences)} sequences")
+    entries.append({"name": name, "cfg": src_cfg, "sequences": sequences, "clips": clips})
+  return entries
+
+
+def make_dataset(data_config, split: str, *, seed: int, process_index: int = 0,
+                 process_count: int = 1) -> grain.MapDataset:
+  """This process's MapDataset of batches (random access; `make_iterator` iterates it)."""
+  if not 0 <= process_index < process_count:
+    raise ValueError(f"process_index {process_index} not in [0, {process_count})")
+  batch = int(data_config.batch_size)
+  if batch % process_count:
+    raise ValueError(f"data.batch_size={batch} is not divisible by process_count="
+                     f"{process_count}")
+  entries = build_entries(data_config, split)
+  loader = ClipLoader(data_config, split, entries)
+  train = split == "train"
+  if train:
+    epochs = int(data_config.num_epochs) or None
+    parts, weights = [], []
+    for s, entry in enumerate(entries):
+      ds = grain.MapDataset.range(len(entry["clips"]))
+      if data_config.shuffle:
+        ds = ds.shuffle(seed=seed * 1000 + s)
+      parts.append(ds.repeat(epochs).map(lambda c, s=s: (s, c)))
+      weights.append(float(entry["cfg"].weight))
+    if any(w <= 0 for w in weights):
+      raise ValueError(f"data source weights must be positive, found {weights}")
+    ds = parts[0] if len(parts) == 1 else grain.MapDataset.mix(parts, weights)
+  else:
+    records = [(s, c) for s, e in enumerate(entries) for c in range(len(e["clips"]))]
+    ds = grain.MapDataset.source(records)
+  ds = ds.random_map(loader, seed=seed)
+  if process_count > 1:
+    ds = ds[process_index::process_count]
+  return ds.batch(batch // process_count, drop_remainder=train)
+
+
+def make_iterator(data_config, split: str, *, seed: int, process_index: int = 0,
+                  process_count: int = 1):
+  """A Grain iterator over numpy batches (DESIGN §3) with `get_state()` / `set_state()`.
+
+  Args:
+    data_config: `drivemvs_jax.data.config.default_data_config()`-shaped ConfigDict.
+    split: 'train' (shuffled, mixed by weight, augmented, endless unless num_epochs) or
+      'eval' (every clip once, in order, no augmentation, depth range from prompts).
+    seed: the pipeline seed (shuffling and every record's augmentation derive from it).
+    process_index, process_count: this host's shard (disjoint and complete over the records).
+  """
+  ds = make_dataset(data_config, split, seed=seed, process_index=process_index,
+                    process_count=process_count)
+  it_ds = ds.to_iter_dataset(grain.ReadOptions(num_threads=int(data_config.get(
+      "read_threads", 2)), prefetch_buffer_size=int(data_config.get("read_prefetch", 2))))
+  if int(data_config.worker_count) > 0:
+    it_ds = it_ds.mp_prefetch(grain.MultiprocessingOptions(
+        num_workers=int(data_config.worker_count),
+        per_worker_buffer_size=int(data_config.worker_buffer_size)))
+  return iter(it_ds)

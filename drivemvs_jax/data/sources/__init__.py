@@ -1,0 +1,91 @@
+"""Dataset readers and their registry.
+
+`open_source(source_cfg, split)` returns the `FrameSequence`s of one configured source
+(`drivemvs_jax.data.config.source_config`). Readers:
+
+  synthetic     the built-in synthetic driving world (default; no files)
+  clip          clip folders (DESIGN §8), also the DDAD and Waymo exports (ddad, waymo)
+  vkitti2       Virtual KITTI 2, both cameras
+  tartanair     TartanAir (NED poses converted to OpenCV); tartanground in the same layout
+  mvssynth      MVS-Synth (EXR depth, JSON cameras)
+  kitti_raw     KITTI raw: image_02, velodyne, calib, oxts
+"""
+
+from __future__ import annotations
+
+from typing import Callable
+
+from drivemvs_jax.data.sources import base
+from drivemvs_jax.data.sources.base import DataError, Frame, FrameSequence
+
+BAD_DATA_ERRORS: tuple[type[Exception], ...] = (DataError, OSError)
+try:  # the clip reader's own error type counts as bad data too
+  from drivemvs_jax.data.clip_folder import ClipFormatError  # pylint: disable=g-import-not-at-top
+  BAD_DATA_ERRORS = BAD_DATA_ERRORS + (ClipFormatError,)
+except ImportError:  # pragma: no cover
+  pass
+
+
+def _synthetic(cfg, split):
+  from drivemvs_jax.data.sources import synthetic  # pylint: disable=g-import-not-at-top
+  return synthetic.read_synthetic(cfg, split)
+
+
+def _clip(cfg, split, default_beams=64):
+  del split
+  from drivemvs_jax.data.sources import clip  # pylint: disable=g-import-not-at-top
+  return clip.read_clips(cfg.root, tuple(cfg.scenes), lidar_beams=int(cfg.source_beams)
+                         or default_beams)
+
+
+def _vkitti2(cfg, split):
+  del split
+  from drivemvs_jax.data.sources import vkitti2  # pylint: disable=g-import-not-at-top
+  return vkitti2.read_vkitti2(cfg.root, tuple(int(c) for c in cfg.cameras) or (0, 1),
+                              tuple(cfg.scenes))
+
+
+def _tartan(dataset):
+  def reader(cfg, split):
+    del split
+    from drivemvs_jax.data.sources import tartanair  # pylint: disable=g-import-not-at-top
+    return tartanair.read_tartanair(cfg.root, tuple(cfg.cameras) or ("left",),
+                                    tuple(cfg.scenes), dataset=dataset)
+  return reader
+
+
+def _mvssynth(cfg, split):
+  del split
+  from drivemvs_jax.data.sources import mvssynth  # pylint: disable=g-import-not-at-top
+  return mvssynth.read_mvssynth(cfg.root, tuple(cfg.scenes))
+
+
+def _kitti_raw(cfg, split):
+  del split
+  from drivemvs_jax.data.sources import kitti_raw  # pylint: disable=g-import-not-at-top
+  return kitti_raw.read_kitti_raw(cfg.root, tuple(cfg.scenes))
+
+
+READERS: dict[str, Callable[..., list[FrameSequence]]] = {
+    "synthetic": _synthetic,
+    "clip": _clip,
+    "ddad": _clip,     # export_ddad writes clip folders
+    "waymo": _clip,    # export_waymo writes clip folders
+    "vkitti2": _vkitti2,
+    "tartanair": _tartan("tartanair"),
+    "tartanground": _tartan("tartanground"),
+    "mvssynth": _mvssynth,
+    "kitti_raw": _kitti_raw,
+}
+
+
+def open_source(source_cfg, split: str) -> list[FrameSequence]:
+  """The sequences of one configured source; ValueError for an unknown reader."""
+  name = source_cfg.reader
+  if name not in READERS:
+    raise ValueError(f"data source reader {name!r}: expected one of {sorted(READERS)}")
+  return READERS[name](source_cfg, split)
+
+
+__all__ = ["BAD_DATA_ERRORS", "DataError", "Frame", "FrameSequence", "READERS", "base",
+           "open_source"]

@@ -1,0 +1,331 @@
+"""Host-side (numpy/OpenCV) transforms from decoded frames to one batch element.
+
+Everything here is deterministic given the `np.random.Generator` of the record (one seed per
+record, drawn by the pipeline), and draws its random numbers in a fixed order.
+
+A sample (one clip, no batch axis):
+  images       [T,V,H,W,3] float32 in [0,1]      K            [T,V,3,3] float32
+  cam_T_world  [T,V,4,4] float32                 view_valid   [T,V] bool
+  prompt       [T,V,H,W] float32 metres, 0 = invalid
+  depth_range  [2] float32                        depth        [T,H,W] float32 (reference GT)
+  sky          [T,H,W] bool                       meta         dict of numpy scalars/arrays
+
+The world frame of a sample is re-centred on the reference camera of frame 0 (relative poses
+are unchanged; float32 keeps millimetres far from the dataset origin).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Sequence
+
+import cv2
+import numpy as np
+
+from drivemvs_jax.data.sources import base
+from drivemvs_jax.geometry import cameras
+
+from drivemvs_jax.geometry import lidar as lidar_lib
+
+Frame = base.Frame
+
+
+# ------------------------------------------------------------------------------------------
+# Geometry: crop + resize with K
+# ------------------------------------------------------------------------------------------
+
+
+def crop_box(in_hw: tuple[int, int], out_hw: tuple[int, int], rng: np.random.Generator | None,
+             scale: tuple[float, float] = (1.0, 1.0)) -> tuple[int, int, int, int]:
+  """A crop `(x0, y0, w, h)` of the output's aspect ratio inside an `in_hw` image.
+
+  Without `rng`: the largest centred crop (the deterministic eval crop; VKITTI 1242x375 to 4:3
+  gives MVSAnywhere's 500x375 centre crop). With `rng`: area fraction U[scale) of that crop at
+  a uniformly random position (MVSAnywhere's RandomResizedCrop at a fixed ratio).
+  """
+  h_in, w_in = in_hw
+  aspect = out_hw[1] / out_hw[0]
+  w_max = min(w_in, h_in * aspect)
+  h_max = w_max / aspect
+  frac = 1.0 if rng is None else math.sqrt(rng.uniform(scale[0], scale[1]))
+  w = max(1, min(w_in, int(round(w_max * frac))))
+  h = max(1, min(h_in, int(round(h_max * frac))))
+  if rng is None:
+    return (w_in - w) // 2, (h_in - h) // 2, w, h
+  return int(rng.integers(0, w_in - w + 1)), int(rng.integers(0, h_in - h + 1)), w, h
+
+
+def crop_resize(array: np.ndarray, box: tuple[int, int, int, int], out_hw: tuple[int, int],
+                nearest: bool) -> np.ndarray:
+  """Crops `[H,W(,C)]` to `box` and resizes to `out_hw` (area-aligned pixel centres).
+
+  Images: INTER_AREA when shrinking (anti-aliased like PIL's bilinear), INTER_LINEAR when
+  growing. Depth/masks: INTER_NEAREST_EXACT (centre-aligned, never mixes valid and invalid).
+  """
+  x0, y0, w, h = box
+  crop = array[y0:y0 + h, x0:x0 + w]
+  if crop.shape[:2] == tuple(out_hw):
+    return np.ascontiguousarray(crop)
+  if nearest:
+    interp = cv2.INTER_NEAREST_EXACT
+  else:
+    interp = cv2.INTER_AREA if out_hw[0] < h and out_hw[1] < w else cv2.INTER_LINEAR
+  src = crop.astype(np.uint8) if crop.dtype == bool else crop
+  out = cv2.resize(src, (out_hw[1], out_hw[0]), interpolation=interp)
+  return out.astype(bool) if crop.dtype == bool else out
+
+
+def crop_resize_K(K: np.ndarray, box: tuple[int, int, int, int], out_hw: tuple[int, int]
+                  ) -> np.ndarray:
+  """Intrinsics after `crop_resize` with the same box."""
+  x0, y0, w, h = box
+  return cameras.resize_intrinsics(cameras.crop_intrinsics(np.asarray(K, np.float64), x0, y0),
+                                   (h, w), tuple(out_hw))
+
+
+# ------------------------------------------------------------------------------------------
+# LiDAR prompts
+# ------------------------------------------------------------------------------------------
+
+
+def project_points(points_lidar: np.ndarray, cam_T_lidar: np.ndarray, K: np.ndarray,
+                   hw: tuple[int, int]) -> np.ndarray:
+  """Sparse depth `[H,W]` float32 of LiDAR points in a view (z-buffer, `lidar.lidar_to_prompt`)."""
+  return np.asarray(lidar_lib.lidar_to_prompt(points_lidar, np.asarray(cam_T_lidar, np.float64),
+                                              np.asarray(K, np.float64), tuple(hw)), np.float32)
+
+
+def downsample_beams(points_lidar: np.ndarray, keep_beams: int, source_beams: int = 64
+                     ) -> np.ndarray:
+  """Keeps `keep_beams` of `source_beams` beams by elevation; `keep_beams` 0 keeps all."""
+  if keep_beams <= 0 or keep_beams >= source_beams:
+    return points_lidar
+  return lidar_lib.downsample_beams(points_lidar, keep_beams, source_beams)
+
+
+def synthesis_config(cfg: Any) -> lidar_lib.LidarSynthesisConfig:
+  """The data config's `prompt_synthesis` block as `lidar.LidarSynthesisConfig`."""
+  return lidar_lib.LidarSynthesisConfig.from_mapping(cfg)
+
+
+def synthesize_prompt(depth: np.ndarray, K: np.ndarray, rng: np.random.Generator, cfg: Any
+                      ) -> np.ndarray:
+  """Sparse virtual-LiDAR prompt `[H,W]` from dense depth (`lidar.synthesize_lidar_from_depth`)."""
+  if not np.any(depth > 0):
+    return np.zeros(depth.shape, np.float32)
+  return np.asarray(lidar_lib.synthesize_lidar_from_depth(depth, K, rng, cfg), np.float32)
+
+
+def prompt_availability(rng: np.random.Generator, probs: Sequence[float], num_views: int
+                        ) -> np.ndarray:
+  """`[V]` bool: which views get a prompt (all / reference only / sources only)."""
+  p_all, p_ref, p_src = (float(p) for p in probs)
+  total = p_all + p_ref + p_src
+  r = rng.random() * total
+  avail = np.ones(num_views, bool)
+  if r >= p_all + p_ref:
+    avail[0] = False
+  elif r >= p_all:
+    avail[1:] = False
+  return avail
+
+
+# ------------------------------------------------------------------------------------------
+# Depth range, flip, colour
+# ------------------------------------------------------------------------------------------
+
+
+def train_depth_range(depth: np.ndarray, rng: np.random.Generator,
+                      fallback: tuple[float, float]) -> np.ndarray:
+  """(min(GT) * U[0.5,1), max(GT) * U[1,2)) over valid GT `[...]` (DESIGN §6)."""
+  u_min, u_max = rng.uniform(0.5, 1.0), rng.uniform(1.0, 2.0)
+  valid = depth[depth > 0]
+  if valid.size == 0:
+    return np.asarray(fallback, np.float32)
+  return np.array([valid.min() * u_min, valid.max() * u_max], np.float32)
+
+
+def prompt_depth_range(prompt: np.ndarray, clamp: tuple[float, float],
+                       fallback: tuple[float, float]) -> np.ndarray:
+  """(0.5 q02, 2 q98) of the valid prompt values, clamped; `fallback` when there are none."""
+  valid = prompt[prompt > 0]
+  if valid.size == 0:
+    return np.asarray(fallback, np.float32)
+  q02, q98 = np.quantile(valid.astype(np.float64), [0.02, 0.98])
+  lo = float(np.clip(0.5 * q02, clamp[0], clamp[1]))
+  hi = float(np.clip(2.0 * q98, clamp[0], clamp[1]))
+  if hi <= lo:
+    lo, hi = clamp if hi <= clamp[0] * 1.0001 or lo >= clamp[1] * 0.9999 else (lo, lo * 1.01)
+  return np.array([lo, hi], np.float32)
+
+
+def flip_sample(sample: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+  """Mirrors every view horizontally, with K and poses mirrored consistently.
+
+  Image column x goes to W-1-x (pixel centre u -> W - u), `cx -> W - cx`, and
+  `cam_T_world -> F cam_T_world F` with F = diag(-1,1,1,1): warping with the true depth stays
+  photo-consistent (tested).
+  """
+  out = dict(sample)
+  width = sample["images"].shape[-2]
+  out["images"] = sample["images"][..., ::-1, :].copy()
+  for key in ("prompt", "depth", "sky"):
+    if key in sample:
+      out[key] = sample[key][..., ::-1].copy()
+  out["K"] = cameras.flip_intrinsics_horizontal(sample["K"], width)
+  out["cam_T_world"] = cameras.flip_pose_horizontal(sample["cam_T_world"])
+  return out
+
+
+def color_jiggle(image: np.ndarray, rng: np.random.Generator, brightness: float,
+                 contrast: float, saturation: float, hue: float) -> np.ndarray:
+  """kornia ColorJiggle(b, c, s, h, p=1) on one float32 RGB `[H,W,3]` image in [0,1].
+
+  Factors b, c, s ~ U[1-x, 1+x], hue shift ~ U[-h, h] turns; the four operations in a random
+  order: brightness adds (b-1), contrast multiplies by c, saturation scales HSV S, hue rotates
+  HSV H; each result is clipped to [0,1].
+  """
+  factors = [rng.uniform(1 - brightness, 1 + brightness), rng.uniform(1 - contrast, 1 + contrast),
+             rng.uniform(1 - saturation, 1 + saturation), rng.uniform(-hue, hue)]
+  img = image.astype(np.float32)
+  for op in rng.permutation(4):
+    if op == 0:
+      img = np.clip(img + (factors[0] - 1.0), 0.0, 1.0)
+    elif op == 1:
+      img = np.clip(img * factors[1], 0.0, 1.0)
+    else:
+      hsv = cv2.cvtColor(img, cv2.COLOR_RGB2HSV)
+      if op == 2:
+        hsv[..., 1] = np.clip(hsv[..., 1] * factors[2], 0.0, 1.0)
+      else:
+        hsv[..., 0] = np.mod(hsv[..., 0] + 360.0 * factors[3], 360.0)
+      img = np.clip(cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB), 0.0, 1.0)
+  return img.astype(np.float32)
+
+
+# ------------------------------------------------------------------------------------------
+# One sample
+# ------------------------------------------------------------------------------------------
+
+
+def _prompt_for(frame: Frame, K: np.ndarray, depth: np.ndarray | None, hw, source_cfg,
+                synth_cfg, lidar_beams: int | None, rng: np.random.Generator,
+                where: str) -> np.ndarray:
+  mode = source_cfg.prompt
+  points = frame.get("lidar_points")
+  if mode == "lidar" or (mode == "auto" and points is not None):
+    if points is None or frame.get("cam_T_lidar") is None:
+      raise base.DataError(f"{where}: prompt='lidar' but the frame has no LiDAR")
+    points = base.check_lidar(points, where)
+    sparse = downsample_beams(points, int(source_cfg.beams),
+                              int(lidar_beams or source_cfg.source_beams))
+    return project_points(sparse, frame["cam_T_lidar"], K, hw)
+  if mode in ("synthesize", "auto"):
+    if depth is None:
+      raise base.DataError(f"{where}: prompt synthesis needs dense depth; the frame has none")
+    return synthesize_prompt(depth, K, rng, synth_cfg)
+  raise ValueError(f"source prompt={mode!r}: expected 'lidar', 'synthesize' or 'auto'")
+
+
+def build_sample(frames: Sequence[Sequence[Frame]], view_valid: np.ndarray, data_cfg: Any,
+                 source_cfg: Any, rng: np.random.Generator, train: bool,
+                 lidar_beams: int | None = None, names: Sequence[Sequence[str]] | None = None,
+                 synth_cfg: Any = None) -> dict[str, Any]:
+  """Turns decoded frames `[T][V]` of one clip into one batch element (module docstring).
+
+  Args:
+    frames: frames[t][v], v = 0 the reference; padded views may repeat any frame.
+    view_valid: `[T,V]` bool.
+    data_cfg: `default_data_config()`-shaped config.
+    source_cfg: the source's config (prompt, beams, gt, ...).
+    rng: the record's generator (all randomness comes from it, in a fixed order).
+    train: augment (random crop, flip, colour) and the training depth-range rule.
+    lidar_beams: beams of the source's LiDAR (for beam downsampling).
+    names: frames' names `[T][V]` for error messages.
+    synth_cfg: `synthesis_config(data_cfg.prompt_synthesis)`, built once by the caller.
+  """
+  if synth_cfg is None:
+    synth_cfg = synthesis_config(data_cfg.prompt_synthesis)
+  out_hw = tuple(int(v) for v in data_cfg.image_hw)
+  T, V = len(frames), len(frames[0])
+  do_flip = train and rng.random() < data_cfg.flip_prob
+  avail = (prompt_availability(rng, data_cfg.prompt_availability, V) if train
+           else np.ones(V, bool))
+  images = np.zeros((T, V) + out_hw + (3,), np.float32)
+  Ks = np.zeros((T, V, 3, 3), np.float64)
+  poses = np.zeros((T, V, 4, 4), np.float64)
+  prompt = np.zeros((T, V) + out_hw, np.float32)
+  depth = np.zeros((T,) + out_hw, np.float32)
+  sky = np.zeros((T,) + out_hw, bool)
+  for t in range(T):
+    for v in range(V):
+      frame = frames[t][v]
+      where = names[t][v] if names is not None else f"frame t={t} v={v}"
+      image = frame["image"]
+      if image.ndim != 3 or image.shape[-1] != 3 or image.dtype != np.uint8:
+        raise base.DataError(f"{where}: expected uint8 [H,W,3] image, found {image.dtype} "
+                             f"{image.shape}")
+      in_hw = image.shape[:2]
+      box = crop_box(in_hw, out_hw, rng if train else None, tuple(data_cfg.crop_scale))
+      K = crop_resize_K(base.check_intrinsics(frame["K"], where), box, out_hw)
+      Ks[t, v] = K
+      poses[t, v] = base.check_pose(frame["cam_T_world"], where)
+      images[t, v] = crop_resize(image, box, out_hw, nearest=False).astype(np.float32) / 255.0
+      dense = None
+      if frame.get("depth") is not None:
+        raw = np.asarray(frame["depth"], np.float32)
+        if raw.shape != in_hw:
+          raise base.DataError(f"{where}: depth {raw.shape} != image {in_hw}")
+        if not np.all(np.isfinite(raw)):
+          raise base.DataError(f"{where}: depth has non-finite values (0 marks invalid)")
+        dense = crop_resize(raw, box, out_hw, nearest=True)
+      if v == 0:
+        if source_cfg.gt == "lidar":
+          if frame.get("lidar_points") is None:
+            raise base.DataError(f"{where}: gt='lidar' but the frame has no LiDAR")
+          depth[t] = project_points(base.check_lidar(frame["lidar_points"], where),
+                                    frame["cam_T_lidar"], K, out_hw)
+        elif dense is not None:
+          depth[t] = dense
+        elif train:
+          raise base.DataError(f"{where}: training needs ground-truth depth; the frame has none")
+        if frame.get("sky") is not None:
+          sky[t] = crop_resize(np.asarray(frame["sky"], bool), box, out_hw, nearest=True)
+      if avail[v] and view_valid[t, v]:
+        prompt[t, v] = _prompt_for(frame, K, dense, out_hw, source_cfg, synth_cfg,
+                                   lidar_beams, rng, where)
+  # Re-centre the world on the reference camera of frame 0.
+  poses = poses @ cameras.invert_pose(poses[0, 0])[None, None]
+  rule = data_cfg.depth_range.train if train else data_cfg.depth_range.eval
+  fixed = tuple(data_cfg.depth_range.fixed)
+  if rule == "gt":
+    depth_range = train_depth_range(depth, rng, fixed)
+  elif rule == "prompt":
+    depth_range = prompt_depth_range(prompt[view_valid], tuple(data_cfg.depth_range.clamp),
+                                     fixed)
+  elif rule == "fixed":
+    depth_range = np.asarray(fixed, np.float32)
+  else:
+    raise ValueError(f"depth_range rule {rule!r}: expected 'gt', 'prompt' or 'fixed'")
+  sample = {"images": images, "K": Ks.astype(np.float32),
+            "cam_T_world": poses.astype(np.float32), "view_valid": view_valid.astype(bool),
+            "prompt": prompt, "depth_range": depth_range.astype(np.float32), "depth": depth,
+            "sky": sky}
+  if do_flip:
+    sample = flip_sample(sample)
+  if train and data_cfg.color_aug.enabled:
+    ca = data_cfg.color_aug
+    for t in range(T):
+      for v in range(V):
+        sample["images"][t, v] = color_jiggle(sample["images"][t, v], rng, ca.brightness,
+                                              ca.contrast, ca.saturation, ca.hue)
+  sample["meta_flip"] = np.bool_(do_flip)
+  sample["meta_avail"] = avail
+  return sample
+
+
+__all__ = [
+    "build_sample", "color_jiggle", "crop_box", "crop_resize", "crop_resize_K",
+    "downsample_beams", "flip_sample", "project_points", "prompt_availability",
+    "prompt_depth_range", "synthesis_config", "synthesize_prompt", "train_depth_range",
+]

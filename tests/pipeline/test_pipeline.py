@@ -1,0 +1,172 @@
+"""The Grain pipeline: batch contract, exact resume with workers, sharding, mixture, bad data."""
+
+import gc
+import logging
+
+import numpy as np
+import pytest
+
+from drivemvs_jax import batch as batch_lib
+from drivemvs_jax.data import config as config_lib
+from drivemvs_jax.data import pipeline
+import pipeline_fixtures as pf
+
+
+@pytest.fixture(scope="module")
+def clip_root(tmp_path_factory):
+  root = tmp_path_factory.mktemp("clips")
+  pf.write_plane_clip(root / "moving", num_frames=8, hw=(48, 64))
+  pf.write_plane_clip(root / "static", num_frames=5, hw=(48, 64), speed=0.0)
+  return root
+
+
+def _cfg(root, **kw):
+  cfg = config_lib.default_data_config()
+  cfg.sources = {"plane": config_lib.source_config("clip", root=str(root))}
+  cfg.image_hw = (32, 48)
+  cfg.batch_size = 2
+  cfg.update(kw)
+  return cfg
+
+
+def _equal(a, b):
+  for key in a:
+    if key == "meta":
+      for m in a[key]:
+        np.testing.assert_array_equal(a[key][m], b[key][m])
+    else:
+      assert a[key].dtype == b[key].dtype
+      np.testing.assert_array_equal(a[key], b[key])
+
+
+def test_batches_follow_the_contract(clip_root):
+  for split in ("train", "eval"):
+    it = pipeline.make_iterator(_cfg(clip_root), split, seed=0)
+    batch = next(it)
+    arrays, meta = pipeline.split_batch(batch)
+    sizes = batch_lib.validate_batch(arrays, require_depth=True)
+    assert sizes == {"B": 2, "T": 2, "V": 3, "H": 32, "W": 48}
+    assert set(meta) >= {"scene", "frame_ids", "condition", "source"}
+    assert meta["frame_ids"].shape == (2, 2, 3)
+    # Re-centred world: the reference camera of frame 0 is the identity.
+    np.testing.assert_allclose(arrays["cam_T_world"][:, 0, 0], np.tile(np.eye(4), (2, 1, 1)),
+                               atol=1e-6)
+    assert (arrays["depth"] > 0).mean() > 0.99
+
+
+@pytest.mark.slow
+def test_resume_is_bit_exact_with_worker_processes(clip_root):
+  cfg = _cfg(clip_root, worker_count=2)
+  it = pipeline.make_iterator(cfg, "train", seed=3)
+  for _ in range(2):
+    next(it)
+  state = it.get_state()
+  expected = [next(it) for _ in range(3)]
+  it2 = pipeline.make_iterator(cfg, "train", seed=3)
+  it2.set_state(state)
+  resumed = [next(it2) for _ in range(3)]
+  for a, b in zip(expected, resumed):
+    _equal(a, b)
+  # Worker processes change nothing: the same batches as the in-process random access.
+  ds = pipeline.make_dataset(_cfg(clip_root), "train", seed=3)
+  for k, a in enumerate(expected):
+    _equal(a, ds[2 + k])
+  del it, it2
+  gc.collect()
+
+
+def test_two_processes_get_disjoint_complete_shards(clip_root):
+  cfg = _cfg(clip_root, batch_size=2)
+  entries = pipeline.build_entries(cfg, "eval")
+  total = len(entries[0]["clips"])
+
+  def clips(ds):
+    return [(str(s), int(c)) for b in (ds[i] for i in range(len(ds)))
+            for s, c in zip(b["meta"]["scene"], b["meta"]["clip"])]
+
+  shards = [clips(pipeline.make_dataset(cfg, "eval", seed=0, process_index=p, process_count=2))
+            for p in range(2)]
+  assert not set(shards[0]) & set(shards[1])
+  assert len(shards[0]) + len(shards[1]) == total
+  # Train: the first epoch splits into disjoint halves whose union is every clip.
+  train = [pipeline.make_dataset(cfg, "train", seed=0, process_index=p, process_count=2)
+           for p in range(2)]
+  n = len(pipeline.build_entries(cfg, "train")[0]["clips"])
+  # One record per process batch: batch i of process p holds global record 2i + p, so the
+  # first n global records (one shuffled epoch) are batches [0, ceil(n/2)) and [0, n//2).
+  seen = [int(train[p][i]["meta"]["clip"][0]) for p, m in ((0, (n + 1) // 2), (1, n // 2))
+          for i in range(m)]
+  assert sorted(seen) == list(range(n))
+  # A record's augmentation does not depend on the process count.
+  whole = pipeline.make_dataset(_cfg(clip_root, batch_size=1), "train", seed=0)
+  np.testing.assert_array_equal(train[1][0]["images"][0], whole[1]["images"][0])
+
+
+def test_mixture_follows_weights(clip_root, tmp_path):
+  pf.write_plane_clip(tmp_path / "other", num_frames=6, hw=(48, 64))
+  cfg = _cfg(clip_root, batch_size=4)
+  cfg.sources = {"a": config_lib.source_config("clip", root=str(clip_root), weight=3.0),
+                 "b": config_lib.source_config("clip", root=str(tmp_path), weight=1.0)}
+  ds = pipeline.make_dataset(cfg, "train", seed=0)
+  names = np.concatenate([ds[i]["meta"]["source"] for i in range(10)])
+  assert abs((names == "a").mean() - 0.75) < 0.1
+
+
+def test_static_ego_clip_is_loaded(clip_root):
+  cfg = _cfg(clip_root, batch_size=1)
+  cfg.sources.plane.scenes = ("static",)
+  batch = next(pipeline.make_iterator(cfg, "eval", seed=0))
+  assert batch["view_valid"].all() and batch["meta"]["scene"][0] == "clip/static"
+
+
+def test_bad_data_raises_or_skips_with_a_log_line(tmp_path, caplog):
+  root = tmp_path / "clips"
+  pf.write_plane_clip(root / "ok", num_frames=6, hw=(48, 64))
+  bad = root / "ok" / "images" / "000003.png"
+  bad.write_bytes(bad.read_bytes()[:100])
+  cfg = _cfg(root, batch_size=1, shuffle=False)
+  ds = pipeline.make_dataset(cfg, "eval", seed=0)
+  with pytest.raises(ValueError, match=r"000003\.png.*truncated"):
+    [ds[i] for i in range(len(ds))]
+  cfg.on_bad_data = "skip"
+  ds = pipeline.make_dataset(cfg, "eval", seed=0)
+  with caplog.at_level(logging.WARNING):
+    batches = [ds[i] for i in range(len(ds))]
+  assert "skipping bad record" in caplog.text and "000003.png" in caplog.text
+  assert all(b["images"].max() > 0 for b in batches)
+  np.save(root / "ok" / "lidar" / "000001.npy", np.zeros((0, 3), np.float32))
+  with pytest.raises(ValueError, match=r"000001\.npy.*empty"):
+    pipeline.make_dataset(_cfg(root, batch_size=1), "eval", seed=0)[0]
+
+
+def test_default_config_reads_the_synthetic_world():
+  try:
+    from drivemvs_jax.data.sources import synthetic as synthetic_source
+    synthetic_source._sequence_class()
+  except ImportError:
+    pytest.skip("synthetic world (drivemvs_jax.data.synthetic) not available yet")
+  cfg = config_lib.default_data_config()
+  cfg.sources.synthetic.num_sequences = 2
+  cfg.sources.synthetic.num_frames = 3
+  cfg.sources.synthetic.image_hw = (48, 72)
+  cfg.image_hw = (32, 48)
+  batch = next(pipeline.make_iterator(cfg, "train", seed=0))
+  arrays, meta = pipeline.split_batch(batch)
+  batch_lib.validate_batch(arrays, require_depth=True)
+  assert all(str(s).startswith("synthetic/train/") for s in meta["scene"])
+  # Eval scenes come from a disjoint seed range.
+  eval_batch = next(pipeline.make_iterator(cfg, "eval", seed=0))
+  assert all(str(s).startswith("synthetic/eval/1") for s in eval_batch["meta"]["scene"])
+
+
+def test_inspect_writes_pictures_and_stats(clip_root, tmp_path, capsys):
+  from drivemvs_jax.data import inspect as inspect_lib
+  out = tmp_path / "pics"
+  src = dict(config_lib.source_config("clip", root=str(clip_root)))
+  assert inspect_lib.main(["--config", "default", "--split", "eval", "--batches", "1",
+                           "--out", str(out), "--set", f"sources={{'plane': {src!r}}}",
+                           "--set", "image_hw=(32,48)"]) == 0
+  pics = sorted(out.glob("*.png"))
+  assert len(pics) == 2 * 2 * 3  # B * T * V
+  text = capsys.readouterr().out
+  assert "prompt" in text and "depth_range" in text and "nonzero" in text
