@@ -1,0 +1,425 @@
+"""Tests for drivemvs_jax.losses against float64 numpy references and hand-computed values.
+
+The numpy references follow MVSAnywhere's semantics literally: invalid GT is NaN and NaN
+spreads through every tap of a filter (PyTorch convolutions multiply NaN by zero taps too), so
+"finite after filtering" is the reference's mask. The JAX code must reproduce that with masks.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+import scipy.ndimage
+
+from drivemvs_jax import losses
+from drivemvs_jax.geometry import normals as normals_lib
+from drivemvs_jax.metrics import nearest_indices
+
+# ------------------------------------------------------------------------------------------
+# float64 numpy references (torch conv semantics: every tap multiplies, NaN * 0 = NaN)
+# ------------------------------------------------------------------------------------------
+
+SOBEL_X = np.array([[-1, 0, 1], [-2, 0, 2], [-1, 0, 1]], np.float64) / 8.0
+SOBEL_Y = SOBEL_X.T
+PASCAL = np.outer([1, 2, 1], [1, 2, 1]).astype(np.float64) / 16.0
+
+
+def gauss2d(size=5, sigma=2.0):
+  x = np.arange(size, dtype=np.float64) - size // 2
+  g = np.exp(-x ** 2 / (2 * sigma ** 2))
+  g /= g.sum()
+  return np.outer(g, g)
+
+
+def ref_correlate(x, kernel, pad_mode, stride=1):
+  """2-D cross-correlation of `[..., H, W]` float64 with padding and stride, every tap used."""
+  x = np.asarray(x, np.float64)
+  r = kernel.shape[0] // 2
+  widths = [(0, 0)] * (x.ndim - 2) + [(r, r), (r, r)]
+  if pad_mode == "zeros":
+    padded = np.pad(x, widths, mode="constant")
+  elif pad_mode == "replicate":
+    padded = np.pad(x, widths, mode="edge")
+  else:
+    padded = np.pad(x, widths, mode=pad_mode)
+  h, w = x.shape[-2:]
+  oh, ow = (h - 1) // stride + 1, (w - 1) // stride + 1
+  out = np.zeros(x.shape[:-2] + (oh, ow))
+  for i in range(kernel.shape[0]):
+    for j in range(kernel.shape[1]):
+      out = out + kernel[i, j] * padded[..., i:i + stride * (oh - 1) + 1:stride,
+                                        j:j + stride * (ow - 1) + 1:stride]
+  return out
+
+
+def ref_blur_pool(x):
+  return ref_correlate(x, PASCAL, "zeros", stride=2)
+
+
+def ref_sobel(x):
+  return ref_correlate(x, SOBEL_X, "replicate"), ref_correlate(x, SOBEL_Y, "replicate")
+
+
+def ref_normals(depth, invK):
+  """depth [H, W] float64 (NaN allowed), invK [3, 3] -> [H, W, 3] (NaN spreads)."""
+  h, w = depth.shape
+  smooth = ref_correlate(depth, gauss2d(), "reflect")
+  ys, xs = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing="ij")
+  pix = np.stack([xs, ys, np.ones_like(xs)], -1)
+  pts = (pix @ invK.T) * smooth[..., None]
+  gx = np.stack([ref_sobel(pts[..., c])[0] for c in range(3)], -1)
+  gy = np.stack([ref_sobel(pts[..., c])[1] for c in range(3)], -1)
+  n = np.cross(gx, gy)
+  return n / np.maximum(np.linalg.norm(n, axis=-1, keepdims=True), 1e-12)
+
+
+def ref_gradient_loss(pred, gt_nan, num_scales=4):
+  """MSGradientLoss with NaN GT; pooled mean over both components of finite GT gradients."""
+  total = 0.0
+  p, g = np.asarray(pred, np.float64), np.asarray(gt_nan, np.float64)
+  for s in range(num_scales):
+    if s > 0:
+      p, g = ref_blur_pool(p), ref_blur_pool(g)
+    gp = np.stack(ref_sobel(1.0 / (p + 1e-6)))
+    gg = np.stack(ref_sobel(1.0 / (g + 1e-6)))
+    sel = np.isfinite(gg)
+    if sel.any():
+      total += np.mean(np.abs(gp[sel] - gg[sel]))
+  return total
+
+
+def rand_scene(seed, shape=(2, 3, 16, 20), invalid=0.0):
+  """Smooth positive depth maps (so filters have something to do) plus an invalid mask."""
+  rng = np.random.default_rng(seed)
+  b, t, h, w = shape
+  ys, xs = np.meshgrid(np.arange(h), np.arange(w), indexing="ij")
+  base = 8.0 + 0.3 * xs + 0.2 * ys + 2.0 * np.sin(xs / 3.0) * np.cos(ys / 4.0)
+  gt = base * rng.uniform(0.8, 1.2, size=(b, t, 1, 1)) + rng.normal(0, 0.05, shape)
+  mask = rng.uniform(size=shape) >= invalid
+  return gt.astype(np.float32), mask
+
+
+# Jitted once per module: op-by-op dispatch of the filter loops costs more than compiling.
+gradient_loss = jax.jit(losses.gradient_loss)
+normals_loss = jax.jit(losses.normals_loss)
+normals_from_depth = jax.jit(losses.normals_from_depth)
+shared_normals_from_depth = jax.jit(normals_lib.normals_from_depth)
+multiscale_log_l1 = jax.jit(losses.multiscale_log_l1, static_argnames=("trim", "weighting"))
+masked_quantile = jax.jit(losses.masked_quantile, static_argnames=("q",))
+erode_mask = jax.jit(losses.erode_mask, static_argnames=("size", "border"))
+blur_pool_mask = jax.jit(losses.blur_pool_mask)
+normals_valid_mask = jax.jit(losses.normals_valid_mask)
+temporal_gradient_loss = jax.jit(losses.temporal_gradient_loss,
+                                 static_argnames=("variant", "threshold"))
+sky_loss = jax.jit(losses.sky_loss)
+
+
+def intrinsics(h, w, f=18.0):
+  return np.array([[f, 0, w / 2 + 0.3], [0, f * 1.1, h / 2 - 0.2], [0, 0, 1]], np.float64)
+
+
+# ------------------------------------------------------------------------------------------
+# Filters and masks
+# ------------------------------------------------------------------------------------------
+
+
+def test_ref_correlate_matches_scipy():
+  """The numpy reference itself agrees with scipy.ndimage on NaN-free inputs."""
+  x = np.random.default_rng(0).normal(size=(9, 12))
+  np.testing.assert_allclose(ref_correlate(x, SOBEL_X, "replicate"),
+                             scipy.ndimage.correlate(x, SOBEL_X, mode="nearest"), atol=1e-12)
+  np.testing.assert_allclose(ref_correlate(x, gauss2d(), "reflect"),
+                             scipy.ndimage.correlate(x, gauss2d(), mode="mirror"), atol=1e-12)
+  np.testing.assert_allclose(ref_blur_pool(x),
+                             scipy.ndimage.correlate(x, PASCAL, mode="constant")[::2, ::2],
+                             atol=1e-12)
+
+
+@pytest.mark.parametrize("hw", [(9, 12), (8, 11)])
+def test_blur_pool_matches_reference(hw):
+  x = np.random.default_rng(1).uniform(1, 5, size=(2,) + hw)
+  out = np.asarray(losses.blur_pool2d(jnp.asarray(x, jnp.float32)))
+  ref = ref_blur_pool(x)
+  assert out.shape == ref.shape == (2, (hw[0] + 1) // 2, (hw[1] + 1) // 2)
+  np.testing.assert_allclose(out, ref, rtol=1e-6)
+
+
+@pytest.mark.parametrize("impl", ["losses", "geometry.normals"])
+def test_sobel_and_gaussian_match_reference(impl):
+  """Both the losses' conv filters and geometry.normals' slice filters match float64."""
+  mod = losses if impl == "losses" else normals_lib
+  x = np.random.default_rng(2).uniform(1, 5, size=(2, 9, 12))
+  gx, gy = jax.jit(mod.sobel)(jnp.asarray(x, jnp.float32))
+  rx, ry = ref_sobel(x)
+  np.testing.assert_allclose(np.asarray(gx), rx, atol=2e-6)
+  np.testing.assert_allclose(np.asarray(gy), ry, atol=2e-6)
+  blurred = jax.jit(mod.gaussian_blur)(jnp.asarray(x, jnp.float32))
+  np.testing.assert_allclose(np.asarray(blurred), ref_correlate(x, gauss2d(), "reflect"),
+                             rtol=1e-6)
+
+
+def test_mask_erosions_equal_nan_propagation():
+  """Each mask rule is exactly where the NaN-filled reference stays finite."""
+  rng = np.random.default_rng(3)
+  mask = rng.uniform(size=(2, 13, 17)) > 0.08
+  x = np.where(mask, 1.0, np.nan)
+  jm = jnp.asarray(mask)
+  np.testing.assert_array_equal(np.asarray(blur_pool_mask(jm)),
+                                np.isfinite(ref_blur_pool(x)))
+  np.testing.assert_array_equal(np.asarray(erode_mask(jm, size=3, border="replicate")),
+                                np.isfinite(ref_sobel(x)[0]))
+  np.testing.assert_array_equal(np.asarray(erode_mask(jm, size=5, border="reflect")),
+                                np.isfinite(ref_correlate(x, gauss2d(), "reflect")))
+  nan_normals = ref_normals(np.where(mask[0], 5.0, np.nan), np.linalg.inv(intrinsics(13, 17)))
+  np.testing.assert_array_equal(np.asarray(normals_valid_mask(jm[0])),
+                                np.isfinite(nan_normals).all(-1))
+
+
+def test_nearest_indices_follow_torch_floor_rule():
+  np.testing.assert_array_equal(nearest_indices(3, 7), [0, 0, 0, 1, 1, 2, 2])
+  np.testing.assert_array_equal(nearest_indices(2, 4), [0, 0, 1, 1])
+  np.testing.assert_array_equal(nearest_indices(5, 2), [0, 2])
+  np.testing.assert_array_equal(nearest_indices(4, 4), [0, 1, 2, 3])
+
+
+# ------------------------------------------------------------------------------------------
+# Depth loss
+# ------------------------------------------------------------------------------------------
+
+
+def test_multiscale_log_l1_hand_computed():
+  """2x2 GT with one invalid pixel; scale 1 is a 1x1 map nearest-upsampled to 2x2."""
+  gt = np.array([[[[1.0, 2.0], [4.0, 0.0]]]], np.float32)
+  mask = gt > 0
+  s0 = np.log(np.array([[[[2.0, 2.0], [4.0, 9.0]]]], np.float32))
+  s1 = np.log(np.array([[[[1.0]]]], np.float32))
+  loss, per_scale = multiscale_log_l1([s0, s1], gt, mask)
+  # s0 errors: log 2, 0, 0 -> mean log2 / 3; s1 errors: 0, log 2, log 4 -> mean log 2.
+  ln2 = np.log(2.0)
+  np.testing.assert_allclose(float(per_scale[0]), ln2 / 3, rtol=1e-6)
+  np.testing.assert_allclose(float(per_scale[1]), ln2, rtol=1e-6)
+  np.testing.assert_allclose(float(loss), ln2 / 3 + ln2 / 2, rtol=1e-6)
+  paper, _ = multiscale_log_l1([s0, s1], gt, mask, weighting="paper")
+  np.testing.assert_allclose(float(paper), ln2 / 3 + ln2 / 4, rtol=1e-6)
+
+
+def test_density_trimming_matches_reference():
+  """A sparse image (70% invalid) drops errors >= its q80; a dense one keeps all pixels."""
+  gt, _ = rand_scene(4, shape=(1, 2, 10, 12))
+  rng = np.random.default_rng(5)
+  mask = np.ones(gt.shape, bool)
+  mask[0, 0] = rng.uniform(size=(10, 12)) > 0.7  # sparse
+  mask[0, 1] = rng.uniform(size=(10, 12)) > 0.1  # dense
+  log_pred = np.log(gt) + rng.normal(0, 0.3, gt.shape).astype(np.float32)
+  gt = gt * mask
+  loss, _ = multiscale_log_l1([log_pred], gt, mask)
+
+  err = np.abs(np.log(np.where(mask, gt, 1.0).astype(np.float64)) - log_pred)
+  keep = mask.copy()
+  for t in range(2):
+    sparsity = 1.0 - mask[0, t].mean()
+    if sparsity > 0.5:
+      q = np.quantile(err[0, t][mask[0, t]], 0.8)  # linear interpolation, as torch.quantile
+      keep[0, t] &= err[0, t] < q
+  assert keep[0, 0].sum() < mask[0, 0].sum() and keep[0, 1].sum() == mask[0, 1].sum()
+  np.testing.assert_allclose(float(loss), err[keep].mean(), rtol=1e-5)
+  untrimmed, _ = multiscale_log_l1([log_pred], gt, mask, trim=False)
+  np.testing.assert_allclose(float(untrimmed), err[mask].mean(), rtol=1e-5)
+
+
+def test_masked_quantile_matches_numpy():
+  rng = np.random.default_rng(6)
+  values = rng.normal(size=(3, 7, 9)).astype(np.float32)
+  mask = rng.uniform(size=values.shape) > 0.5
+  mask[2] = False
+  got = np.asarray(masked_quantile(jnp.asarray(values), jnp.asarray(mask), q=0.8))
+  for i in range(2):
+    np.testing.assert_allclose(got[i], np.quantile(values[i][mask[i]], 0.8), rtol=1e-6)
+  assert got[2] == np.inf
+
+
+# ------------------------------------------------------------------------------------------
+# Gradient and normals losses
+# ------------------------------------------------------------------------------------------
+
+
+def test_gradient_loss_matches_nan_reference():
+  gt, mask = rand_scene(7, shape=(2, 1, 24, 28), invalid=0.03)
+  pred = gt * np.random.default_rng(8).uniform(0.9, 1.1, gt.shape).astype(np.float32)
+  got = float(gradient_loss(pred, gt * mask, mask))
+  ref = ref_gradient_loss(pred, np.where(mask, gt, np.nan))
+  assert ref > 0
+  np.testing.assert_allclose(got, ref, rtol=1e-5)  # measured 8e-8
+
+
+def test_normals_from_depth_matches_reference_and_tilted_plane():
+  h, w = 24, 30
+  K = intrinsics(h, w)
+  invK = np.linalg.inv(K)
+  # Plane n . X = d with a tilted normal (pointing away from the camera, like +z).
+  n = np.array([0.3, -0.2, 1.0])
+  n /= np.linalg.norm(n)
+  plane_d = 10.0
+  ys, xs = np.meshgrid(np.arange(h) + 0.5, np.arange(w) + 0.5, indexing="ij")
+  rays = np.stack([xs, ys, np.ones_like(xs)], -1) @ invK.T
+  depth = plane_d / (rays @ n)
+  got = np.asarray(normals_from_depth(jnp.asarray(depth, jnp.float32),
+                                             jnp.asarray(invK, jnp.float32)))
+  np.testing.assert_allclose(got, ref_normals(depth, invK), atol=1e-5)  # measured 2.6e-6
+  shared = shared_normals_from_depth(jnp.asarray(depth, jnp.float32),
+                                     jnp.asarray(invK, jnp.float32))
+  np.testing.assert_allclose(got, np.asarray(shared), atol=2e-5)
+  # Away from the 2 + 1 pixel border the blurred plane is still (almost) the plane.
+  inner = got[3:-3, 3:-3]
+  cos = inner @ n
+  assert np.min(cos) > 1 - 1e-5, np.min(cos)  # measured 1 - 2.3e-7
+
+
+def test_normals_loss_matches_reference_with_dense_rule():
+  h, w = 20, 24
+  gt, _ = rand_scene(9, shape=(1, 2, h, w))
+  mask = np.ones(gt.shape, bool)
+  mask[0, 0, 5:8, 6:9] = False  # dense image with a hole
+  mask[0, 1, :, : w * 2 // 3] = False  # sparse image: no normals loss at all
+  pred = (gt * np.random.default_rng(10).uniform(0.95, 1.05, gt.shape)).astype(np.float32)
+  K = np.broadcast_to(intrinsics(h, w), (1, 2, 3, 3))
+  invK = np.linalg.inv(K)
+  got = float(normals_loss(pred, gt * mask, mask, invK.astype(np.float32)))
+  n_pred = ref_normals(pred[0, 0].astype(np.float64), invK[0, 0])
+  n_gt = ref_normals(np.where(mask[0, 0], gt[0, 0], np.nan).astype(np.float64), invK[0, 0])
+  sel = np.isfinite(n_gt).all(-1)
+  ref = np.mean(0.5 * (1 - np.sum(n_pred * n_gt, -1))[sel])
+  assert ref > 0
+  np.testing.assert_allclose(got, ref, rtol=1e-4)  # measured 1.2e-5 (float32 1 - cos)
+
+
+# ------------------------------------------------------------------------------------------
+# Temporal and sky
+# ------------------------------------------------------------------------------------------
+
+
+def test_temporal_gradient_loss_hand_computed():
+  # One clip, T = 2, 1x3 pixels. GT frame 1 range: 20 - 10 = 10 -> threshold 0.5.
+  gt = np.array([[[[10.0, 14.0, 20.0]], [[10.2, 15.0, 20.0]]]], np.float32)
+  pred = np.array([[[[11.0, 14.0, 21.0]], [[11.5, 14.0, 20.0]]]], np.float32)
+  mask = np.ones(gt.shape, bool)
+  # dg = (0.2, 1.0, 0.0): pixel 1 exceeds 0.5 -> dropped. dp = (0.5, 0, -1).
+  # default: |0.5 - 0.2| = 0.3, |-1 - 0| = 1 -> 0.65.
+  got = float(temporal_gradient_loss(pred, gt, mask))
+  np.testing.assert_allclose(got, 0.65, rtol=1e-5)
+  # paper (absolute tau = 0.05 m): only pixel 2 (dg = 0) survives; | |-1| - 0 | = 1.
+  got = float(temporal_gradient_loss(pred, gt, mask, variant="paper"))
+  np.testing.assert_allclose(got, 1.0, rtol=1e-6)
+  # paper with tau = 0.5: pixels 0 and 2: | 0.5 - 0.2 | = 0.3 and 1 -> 0.65 (signs don't matter).
+  flipped = pred.copy()
+  flipped[0, 1, 0, 0] = 10.5  # dp = -0.5 instead of +0.5
+  got = float(temporal_gradient_loss(flipped, gt, mask, variant="paper", threshold=0.5))
+  np.testing.assert_allclose(got, 0.65, rtol=1e-5)
+  got = float(temporal_gradient_loss(flipped, gt, mask, threshold=0.05))
+  np.testing.assert_allclose(got, (0.7 + 1.0) / 2, rtol=1e-5)  # signed: |-0.5 - 0.2| = 0.7
+  # Invalid pixel in either frame removes the pair.
+  mask[0, 0, 0, 2] = False
+  got = float(temporal_gradient_loss(pred, gt, mask))
+  np.testing.assert_allclose(got, 0.3, rtol=1e-5)
+  # T = 1 gives 0.
+  assert float(temporal_gradient_loss(pred[:, :1], gt[:, :1], mask[:, :1])) == 0.0
+
+
+def test_sky_loss_hand_computed():
+  logits_s0 = np.array([[[[2.0, -1.0], [0.0, 3.0]]]], np.float32)
+  logits_s1 = np.array([[[[1.0]]]], np.float32)
+  sky = np.array([[[[True, False], [True, False]]]])
+  valid = np.array([[[[True, True], [True, False]]]])
+
+  def bce(x, y):
+    return -(y * np.log(1 / (1 + np.exp(-x))) + (1 - y) * np.log(1 - 1 / (1 + np.exp(-x))))
+
+  s0 = np.mean([bce(2.0, 1), bce(-1.0, 0), bce(0.0, 1)])
+  s1 = np.mean([bce(1.0, 1), bce(1.0, 0), bce(1.0, 1)])
+  loss, per_scale = sky_loss([logits_s0, logits_s1], sky, valid)
+  np.testing.assert_allclose([float(p) for p in per_scale], [s0, s1], rtol=1e-5)
+  np.testing.assert_allclose(float(loss), s0 + s1 / 2, rtol=1e-5)
+
+
+# ------------------------------------------------------------------------------------------
+# Total loss
+# ------------------------------------------------------------------------------------------
+
+B, T, H, W = 2, 3, 16, 20
+
+
+def make_batch(seed=11, invalid=0.0):
+  gt, mask = rand_scene(seed, shape=(B, T, H, W), invalid=invalid)
+  K = np.broadcast_to(intrinsics(H, W), (B, T, 2, 3, 3)).astype(np.float32)
+  sky = np.zeros(gt.shape, bool)
+  sky[..., :2, :] = True
+  return {"depth": jnp.asarray(gt * mask), "K": jnp.asarray(K), "sky": jnp.asarray(sky)}
+
+
+def make_outputs(depth):
+  depth = jnp.asarray(depth)
+  return {
+      "depth": depth,
+      "log_depth_scales": [jnp.log(depth), jnp.log(depth[..., ::4, ::4])],
+      "sky_logits": [jnp.zeros_like(depth)],
+  }
+
+
+@pytest.fixture(scope="module")
+def loss_and_grad():
+  """One compilation for every total-loss test: ((loss, terms), d loss / d outputs)."""
+  cfg = losses.default_loss_config()
+  cfg.sky_weight = 0.1
+  return jax.jit(jax.value_and_grad(lambda o, b: losses.total_loss(o, b, cfg), has_aux=True))
+
+
+def test_total_loss_zero_at_gt_and_positive_otherwise(loss_and_grad):
+  batch = make_batch()
+  gt = batch["depth"]
+  (_, terms), _ = loss_and_grad(make_outputs(gt), batch)
+  for name in ("depth_s0", "grad", "normals", "temporal"):
+    assert abs(float(terms[name])) < 1e-6, (name, float(terms[name]))
+  assert float(terms["depth_s1"]) > 0  # the coarse scale is not equal to the GT
+  assert float(terms["valid_px"]) == B * T * H * W
+  noisy = gt * jnp.asarray(np.random.default_rng(12).uniform(0.8, 1.2, gt.shape), jnp.float32)
+  (loss, terms), _ = loss_and_grad(make_outputs(noisy), batch)
+  for name in ("depth_s0", "grad", "normals", "temporal", "sky"):
+    assert float(terms[name]) > 1e-4, name
+  expected = (terms["depth"] + terms["grad"] + terms["normals"] + terms["temporal"]
+              + 0.1 * terms["sky"])
+  np.testing.assert_allclose(float(loss), float(expected), rtol=1e-6)
+  np.testing.assert_allclose(float(terms["sky"]), np.log(2.0), rtol=1e-5)  # logits 0
+
+
+def test_total_loss_all_invalid_is_zero_and_finite(loss_and_grad):
+  batch = make_batch()
+  batch["depth"] = jnp.zeros_like(batch["depth"])
+  noisy = make_outputs(jnp.full((B, T, H, W), 7.0, jnp.float32))
+  (loss, terms), grads = loss_and_grad(noisy, batch)
+  assert all(np.isfinite(float(v)) for v in terms.values())
+  assert float(terms["valid_px"]) == 0.0
+  for name in ("depth", "grad", "normals", "temporal"):
+    assert float(terms[name]) == 0.0, name
+  np.testing.assert_allclose(float(loss), 0.1 * float(terms["sky"]), rtol=1e-6)
+  assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads))
+  assert float(jnp.sum(jnp.abs(grads["depth"]))) == 0.0
+
+
+def test_total_loss_gradients_finite_with_holes(loss_and_grad):
+  batch = make_batch(seed=13, invalid=0.02)
+  outputs = make_outputs(batch["depth"] + 0.3 + jnp.where(batch["depth"] > 0, 0.0, 5.0))
+  (loss, _), grads = loss_and_grad(outputs, batch)
+  assert np.isfinite(float(loss))
+  leaves = jax.tree.leaves(grads)
+  assert all(bool(jnp.all(jnp.isfinite(g))) for g in leaves)
+  assert float(jnp.sum(jnp.abs(grads["depth"]))) > 0
+  assert float(jnp.sum(jnp.abs(grads["log_depth_scales"][1]))) > 0
+
+
+def test_total_loss_rejects_bad_batch():
+  batch = make_batch()
+  outputs = make_outputs(batch["depth"] + 1.0)
+  with pytest.raises(KeyError, match="'K'"):
+    losses.total_loss(outputs, {"depth": batch["depth"]})
+  with pytest.raises(ValueError, match=r"batch\['K'\]"):
+    losses.total_loss(outputs, {"depth": batch["depth"], "K": batch["K"][:, :, 0]})
