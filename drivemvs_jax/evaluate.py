@@ -1,0 +1,879 @@
+"""Evaluation: benchmark suites, robustness sweeps and baselines, all through one loop (DESIGN §9).
+
+    run_evaluation({"tiny": ModelPredictor(...), "densify_linear": DensifyPredictor()},
+                   ["synthetic", "beams", "blind"], config, "out/")
+
+For every suite and every setting of a sweep, the eval split of the data pipeline
+(`drivemvs_jax.data`, non-overlapping clips, no augmentation) is read once and every predictor
+runs on the same batches. Metrics come from `drivemvs_jax.metrics` (per image over GT > 0.5 m,
+prediction nearest-upsampled to the GT size, then the mean over images; TAE over consecutive
+frames of each scene, averaged over scenes).
+
+Predictors
+----------
+Anything with a `name` and `predict(arrays) -> {"depth": [B,T,H,W] float32 metres, ...}` (the
+`Predictor` protocol; `arrays` is a numpy batch, DESIGN §3). `ModelPredictor` wraps a Flax
+model and its variables behind a jitted `make_eval_step`; `drivemvs_jax.baselines` has the
+prompt-densification baselines (`densify_nearest`, `densify_linear`) and `constant` / `oracle`.
+
+Suites (`--suite` names)
+------------------------
+  synthetic            the held-out synthetic benchmark (eval seeds >= 1,000,000), all
+                       conditions (scene k has condition day/dark/rain/static[k % 4])
+  synthetic_day, synthetic_dark, synthetic_rain, synthetic_static
+                       one condition each: `eval.synthetic.num_sequences` scenes of that
+                       condition with the same eval seeds (not a subset of `synthetic`'s scenes)
+  clips                every clip folder at or below `eval.clips_dir`
+  kitti                KITTI raw drives of the official val split (see below), GT = single-frame
+                       LiDAR, prompts = `eval.kitti_beams` (16) of its 64 beams
+  ddad, waymo          clip folders exported by `data/export_ddad.py` / `export_waymo.py` from the
+                       val split, GT = single-frame LiDAR, prompts = 16 of 128 / 8 of 64 beams
+  beams[:BASE]         sweep: prompts of `eval.beams_sweep` = 64, 32, 16, 8, 4 beams
+  occlusion[:BASE]     sweep: the lowest `ratio` of the (already downsampled) beams removed,
+                       `eval.occlusion_sweep` = 0, 0.25, 0.5, 0.75 (paper Fig. 5b)
+  blind[:BASE]         the reference view's prompt removed, prompts on sources only
+BASE is any of the non-sweep suites (default `eval.sweep_base` = 'synthetic').
+
+Expected data for the real benchmarks
+-------------------------------------
+* KITTI: `eval.kitti_root` is the KITTI raw root (`<date>/<date>_drive_XXXX_sync/{image_02,
+  velodyne_points,oxts}` and the per-date calib files). `eval.kitti_split` (default
+  `<kitti_root>/splits/val.txt`) lists the drive folder names of the val split, one per line:
+  the drives of KITTI depth completion's `data_depth_annotated/val/` (13 drives;
+  `ls data_depth_annotated/val > splits/val.txt` makes it).
+* DDAD: `eval.ddad_root` holds the val scenes exported with
+  `python -m drivemvs_jax.data.export_ddad --split val --out ROOT` (one clip folder per scene).
+* Waymo: `eval.waymo_root` holds the validation segments exported with
+  `python -m drivemvs_jax.data.export_waymo --tfrecords .../validation/*.tfrecord --out ROOT`.
+A missing root, split file or drive raises FileNotFoundError naming it.
+
+Outputs in `out_dir`
+--------------------
+* `metrics.json`. With one predictor: `{suite: metrics}`, sweeps `{suite: {setting: metrics}}`.
+  With several predictors a predictor level is inserted under the suite: `{suite: {predictor:
+  metrics}}`, sweeps `{suite: {predictor: {setting: metrics}}}`. `metrics` holds `MAE` (m),
+  `AbsRel` (%), `tau` (% of pixels with max(d/gt, gt/d) < 1.25), `TAE` (%, when computed),
+  `frames` (images with valid GT), `frames_skipped`, `sequences`, `delta2`, `delta3` (%),
+  `rmse` (m), `sq_rel` (m), and for sweep settings the swept value (`beams` / `occlusion`).
+  Setting keys are `"64"`, `"32"`, ... (beams) and `"0"`, `"0.25"`, ... (occlusion ratio).
+* `frames.csv`: one row per (suite, setting, predictor, frame): source, scene, frame id, t,
+  clip, condition and the per-image metrics.
+* `pictures/<suite>[/<setting>]/<scene>_<frame>.png`: image | prompt overlay | GT on top, then
+  per predictor: depth | relative-error map | numbers; fixed colour scales
+  (`drivemvs_jax.visualize`: inverse depth on 1-80 m, error 0-25 %).
+* `<suite>.png` for sweeps: AbsRel against the swept value, one line per predictor.
+* `metrics.md`: the comparison table that is also printed.
+
+Config keys (`config.eval`, defaults in `default_eval_config`)
+----------------------------------------------------------------
+suites, batch_size, max_frames (0 = all; rounded up to whole batches), num_pictures,
+depth_range ('prompt' | 'fixed' | 'mvsanywhere': the model's pose heuristic; the data side then
+uses 'prompt'), num_refinement_steps, output_keys, tae, seed, sweep_base, beams_sweep,
+occlusion_sweep, synthetic.{num_sequences, num_frames, render_hw, beams}, clips_dir,
+clips_beams, clips_prompt, clips_gt, clips_source_beams, kitti_root, kitti_split, kitti_beams,
+ddad_root, ddad_beams, waymo_root, waymo_beams, read_threads, worker_count, vis_depth_range,
+vis_error_max.
+"""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import importlib.util
+import json
+import logging
+import math
+import os
+import pathlib
+import re
+from typing import Any, Callable, Mapping, Protocol, Sequence, runtime_checkable
+
+import grain
+import ml_collections
+import numpy as np
+import tqdm
+
+from drivemvs_jax import batch as batch_lib
+from drivemvs_jax import metrics as metrics_lib
+from drivemvs_jax import visualize
+from drivemvs_jax.data import config as data_config_lib
+from drivemvs_jax.data import pipeline
+from drivemvs_jax.data import sources as sources_lib
+from drivemvs_jax.data import transforms
+from drivemvs_jax.data.sources import base as sources_base
+from drivemvs_jax.geometry import lidar as lidar_lib
+
+_log = logging.getLogger(__name__)
+
+BENCHMARK_SUITES = ("synthetic", "synthetic_day", "synthetic_dark", "synthetic_rain",
+                    "synthetic_static", "clips", "kitti", "ddad", "waymo")
+SWEEP_SUITES = ("beams", "occlusion")
+SUITES = BENCHMARK_SUITES + SWEEP_SUITES + ("blind",)
+
+Arrays = Mapping[str, np.ndarray]
+
+
+# ------------------------------------------------------------------------------------------
+# Predictors
+# ------------------------------------------------------------------------------------------
+
+
+@runtime_checkable
+class Predictor(Protocol):
+  """What evaluation and prediction run: `name` and `predict(arrays) -> outputs`.
+
+  `arrays` is a numpy batch (DESIGN §3, no metadata). The outputs hold `depth [B,T,H,W]`
+  float32 metres (any H, W: evaluation nearest-upsamples to the GT size) and optionally
+  `depth_scales` and `logits`.
+  """
+
+  name: str
+
+  def predict(self, arrays: Arrays) -> dict[str, np.ndarray]:
+    ...
+
+
+def make_eval_step(model, config: ml_collections.ConfigDict | None = None
+                   ) -> Callable[[Any, Arrays], dict[str, Any]]:
+  """A jitted `(variables, arrays) -> outputs` running `model.apply(variables, arrays, train=False)`.
+
+  `config.eval.depth_range == 'mvsanywhere'` passes `depth_range_mode='mvsanywhere'` and
+  `config.eval.num_refinement_steps > 0` passes `num_refinement_steps` to the model; otherwise
+  only `train=False` is passed. The outputs are the model's entries named in
+  `config.eval.output_keys` (default `('depth',)`): fewer device-to-host copies, no `aux`.
+  """
+  ecfg = eval_config(config)
+  kwargs: dict[str, Any] = {}
+  if ecfg.depth_range == "mvsanywhere":
+    kwargs["depth_range_mode"] = "mvsanywhere"
+  if int(ecfg.num_refinement_steps) > 0:
+    kwargs["num_refinement_steps"] = int(ecfg.num_refinement_steps)
+  keys = tuple(ecfg.output_keys) or ("depth",)
+
+  def eval_step(variables, arrays):
+    outputs = model.apply(variables, arrays, train=False, **kwargs)
+    if "depth" not in outputs:
+      raise KeyError(f"model outputs lack 'depth' (found {sorted(outputs)})")
+    return {k: outputs[k] for k in keys if k in outputs}
+
+  import jax  # pylint: disable=g-import-not-at-top
+  return jax.jit(eval_step)
+
+
+class ModelPredictor:
+  """A Flax model with its variables as a `Predictor` (jitted, fixed batch shape).
+
+  Only the model inputs of the batch contract (`batch.REQUIRED_KEYS`) go to the device, never
+  the ground truth. A batch smaller than the first one seen (the eval split's last batch) is
+  padded by repeating its last element, so the step compiles once, and the outputs trimmed.
+  """
+
+  def __init__(self, model, variables, config: ml_collections.ConfigDict | None = None,
+               name: str = "model"):
+    self.model = model
+    self.variables = variables
+    self.name = name
+    self._step = make_eval_step(model, config)
+    self._batch_size: int | None = None
+
+  def predict(self, arrays: Arrays) -> dict[str, np.ndarray]:
+    import jax  # pylint: disable=g-import-not-at-top
+    inputs = {k: np.asarray(arrays[k]) for k in batch_lib.REQUIRED_KEYS}
+    b = inputs[batch_lib.IMAGES].shape[0]
+    if self._batch_size is None or b > self._batch_size:
+      self._batch_size = b
+    if b < self._batch_size:
+      pad = self._batch_size - b
+      inputs = {k: np.concatenate([v, np.repeat(v[-1:], pad, axis=0)], axis=0)
+                for k, v in inputs.items()}
+    outputs = jax.device_get(self._step(self.variables, inputs))
+    return jax.tree_util.tree_map(lambda x: np.asarray(x)[:b], outputs)
+
+
+def load_variables(workdir: str | os.PathLike, step: int | None = None):
+  """Model variables of a training run (the latest checkpoint, or `step`).
+
+  Delegates to `drivemvs_jax.train.checkpoint` (its `restore_variables(workdir, step=...)` or
+  `load_variables(workdir, step=...)`). Raises FileNotFoundError for a missing workdir and
+  NotImplementedError while the checkpoint module does not provide a restore function.
+  """
+  workdir = pathlib.Path(workdir)
+  if not workdir.is_dir():
+    raise FileNotFoundError(f"--workdir {workdir}: not a directory (expected a training run)")
+  try:
+    from drivemvs_jax.train import checkpoint  # pylint: disable=g-import-not-at-top
+  except ImportError as e:
+    raise NotImplementedError(
+        f"loading a checkpoint from {workdir} needs drivemvs_jax/train/checkpoint.py, which "
+        "does not exist yet; evaluate baselines with --baseline instead") from e
+  for fn_name in ("restore_variables", "load_variables"):
+    fn = getattr(checkpoint, fn_name, None)
+    if callable(fn):
+      return fn(str(workdir), step=step)
+  raise NotImplementedError(
+      "drivemvs_jax.train.checkpoint has no restore_variables(workdir, step=None) -> variables; "
+      f"cannot load {workdir}")
+
+
+def build_model_predictor(workdir: str | os.PathLike, config: ml_collections.ConfigDict,
+                          step: int | None = None, name: str | None = None) -> ModelPredictor:
+  """`ModelPredictor` of the model in `config.model` with the variables of `workdir`."""
+  if not pathlib.Path(workdir).is_dir():
+    raise FileNotFoundError(f"--workdir {workdir}: not a directory (expected a training run)")
+  if "model" not in config:
+    raise KeyError("config.model is missing: evaluating a --workdir needs the model config")
+  from drivemvs_jax.models import drivemvs  # pylint: disable=g-import-not-at-top
+  model = drivemvs.build_model(config.model)
+  variables = load_variables(workdir, step)
+  name = name or pathlib.Path(workdir).resolve().name + (f"@{step}" if step is not None else "")
+  return ModelPredictor(model, variables, config, name=name)
+
+
+# ------------------------------------------------------------------------------------------
+# Config
+# ------------------------------------------------------------------------------------------
+
+
+def default_eval_config() -> ml_collections.ConfigDict:
+  """Defaults of `config.eval` (the module docstring lists what each key does)."""
+  c = ml_collections.ConfigDict()
+  c.suites = ("synthetic",)
+  c.batch_size = 1
+  c.max_frames = 0
+  c.num_pictures = 4
+  c.depth_range = "prompt"          # 'prompt' | 'fixed' | 'mvsanywhere'
+  c.num_refinement_steps = 0
+  c.output_keys = ("depth",)
+  c.tae = True
+  c.seed = 0
+  c.read_threads = 2
+  c.worker_count = 0
+  c.sweep_base = "synthetic"
+  c.beams_sweep = (64, 32, 16, 8, 4)
+  c.occlusion_sweep = (0.0, 0.25, 0.5, 0.75)
+  c.synthetic = ml_collections.ConfigDict()
+  c.synthetic.num_sequences = 8     # multiple of 4: two scenes per condition
+  c.synthetic.num_frames = 24
+  c.synthetic.render_hw = (0, 0)    # (0, 0): render at config.data.image_hw
+  c.synthetic.beams = 16            # prompts: 16 of the 64 beams, as KITTI
+  c.clips_dir = ""
+  c.clips_beams = 0                 # 0 keeps every beam of the clips' LiDAR
+  c.clips_source_beams = 64
+  c.clips_prompt = "auto"           # 'lidar' | 'synthesize' (from GT depth) | 'auto'
+  c.clips_gt = "depth"              # 'depth' (depth/ PNGs) | 'lidar'
+  c.kitti_root = ""
+  c.kitti_split = ""                # '' = <kitti_root>/splits/val.txt
+  c.kitti_beams = 16
+  c.ddad_root = ""
+  c.ddad_beams = 16
+  c.waymo_root = ""
+  c.waymo_beams = 8
+  c.vis_depth_range = visualize.VIS_DEPTH_RANGE
+  c.vis_error_max = visualize.VIS_ERROR_MAX
+  return c
+
+
+def _fill_defaults(cfg: ml_collections.ConfigDict, defaults: ml_collections.ConfigDict) -> None:
+  for key, value in defaults.items():
+    if key not in cfg:
+      cfg[key] = copy.deepcopy(value)
+    elif isinstance(value, ml_collections.ConfigDict) and isinstance(
+        cfg[key], ml_collections.ConfigDict):
+      _fill_defaults(cfg[key], value)
+
+
+def with_defaults(config: ml_collections.ConfigDict | None) -> ml_collections.ConfigDict:
+  """A copy of `config` with `data` and `eval` completed from the defaults."""
+  config = ml_collections.ConfigDict() if config is None else copy.deepcopy(config)
+  with config.unlocked():
+    if "data" not in config:
+      config.data = data_config_lib.default_data_config()
+    if "eval" not in config:
+      config.eval = default_eval_config()
+    else:
+      _fill_defaults(config.eval, default_eval_config())
+  return config
+
+
+def eval_config(config: ml_collections.ConfigDict | None) -> ml_collections.ConfigDict:
+  """`config.eval` with defaults filled in."""
+  return with_defaults(config).eval
+
+
+def load_config_file(spec: str) -> ml_collections.ConfigDict:
+  """`path/to/config.py[:arg]` -> `get_config(arg)` (as ml_collections' config_flags)."""
+  path, _, arg = spec.partition(":")
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f"config file {path}: not found")
+  module_spec = importlib.util.spec_from_file_location("_drivemvs_config", path)
+  module = importlib.util.module_from_spec(module_spec)
+  module_spec.loader.exec_module(module)
+  if not hasattr(module, "get_config"):
+    raise AttributeError(f"config file {path}: defines no get_config()")
+  return module.get_config(arg) if arg else module.get_config()
+
+
+# ------------------------------------------------------------------------------------------
+# Degraded LiDAR (occlusion sweep): a reader hook around any LiDAR source
+# ------------------------------------------------------------------------------------------
+
+DEGRADED_READER = "eval_degraded_lidar"
+
+
+class DegradedLidarSequence(sources_base.FrameSequence):
+  """A sequence whose LiDAR sweeps are beam-downsampled, then occluded from the bottom up.
+
+  The order matters: `keep_beams` of the sensor's beams are kept first (KITTI 64 -> 16), then
+  the lowest `round(occlusion * keep_beams)` of those are removed (`lidar.occlude_bottom_up`).
+  When the source's ground truth is the LiDAR itself (`gt_from_lidar`), the full sweep is
+  projected at the frame's own resolution into `depth` first, so the ground truth stays
+  complete (the pipeline then crops/resizes it with nearest). A sweep that loses every point
+  is replaced by one point behind the camera, which projects nowhere.
+  """
+
+  def __init__(self, inner: sources_base.FrameSequence, keep_beams: int, occlusion: float,
+               source_beams: int, gt_from_lidar: bool):
+    self.inner = inner
+    self.scene_id = inner.scene_id
+    self.lidar_beams = inner.lidar_beams
+    self.keep_beams = int(keep_beams)
+    self.occlusion = float(occlusion)
+    self.source_beams = int(inner.lidar_beams or source_beams)
+    self.gt_from_lidar = bool(gt_from_lidar)
+
+  def __len__(self) -> int:
+    return len(self.inner)
+
+  def poses(self) -> np.ndarray:
+    return self.inner.poses()
+
+  def frame_name(self, i: int) -> str:
+    return self.inner.frame_name(i)
+
+  def frame(self, i: int) -> sources_base.Frame:
+    fr = dict(self.inner.frame(i))
+    points = fr.get("lidar_points")
+    if points is None:
+      return fr
+    where = self.frame_name(i)
+    points = sources_base.check_lidar(points, where)
+    cam_T_lidar = np.asarray(fr["cam_T_lidar"], np.float64)
+    if self.gt_from_lidar:
+      fr["depth"] = lidar_lib.lidar_to_prompt(points, cam_T_lidar, fr["K"],
+                                              fr["image"].shape[:2])
+    beams = self.source_beams
+    if 0 < self.keep_beams < beams:
+      points = lidar_lib.downsample_beams(points, self.keep_beams, beams)
+      beams = self.keep_beams
+    if self.occlusion > 0 and points.shape[0]:
+      points = lidar_lib.occlude_bottom_up(points, self.occlusion, beams)
+    if points.shape[0] == 0:
+      behind = np.linalg.inv(cam_T_lidar) @ np.array([0.0, 0.0, -1000.0, 1.0])
+      points = np.zeros((1, fr["lidar_points"].shape[1]), np.float32)
+      points[0, :3] = behind[:3]
+    fr["lidar_points"] = points.astype(np.float32)
+    return fr
+
+
+def _degraded_reader(cfg, split):
+  inner_cfg = copy.deepcopy(cfg)
+  with inner_cfg.unlocked():
+    inner_cfg.reader = cfg.inner_reader
+  return [DegradedLidarSequence(s, int(cfg.keep_beams), float(cfg.occlusion),
+                                int(cfg.source_beams), bool(cfg.gt_from_lidar))
+          for s in sources_lib.open_source(inner_cfg, split)]
+
+
+sources_lib.READERS.setdefault(DEGRADED_READER, _degraded_reader)
+
+
+# ------------------------------------------------------------------------------------------
+# Suites
+# ------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Setting:
+  """One evaluated configuration: a data config plus an optional batch post-processing.
+
+  Attributes:
+    suite: the suite name as requested (e.g. 'beams:kitti').
+    label: the sweep setting ('' for plain suites), e.g. '16' or '0.25'.
+    data_config: the data pipeline config whose eval split is read.
+    postprocess: `arrays -> arrays` applied to every batch before the predictors (e.g. blind).
+    sweep_key / sweep_value: the swept quantity ('beams' / 16), or None.
+  """
+  suite: str
+  label: str
+  data_config: ml_collections.ConfigDict
+  postprocess: Callable[[dict[str, np.ndarray]], dict[str, np.ndarray]] | None = None
+  sweep_key: str | None = None
+  sweep_value: float | None = None
+
+
+def _kitti_drives(ecfg) -> tuple[str, ...]:
+  root = pathlib.Path(ecfg.kitti_root) if ecfg.kitti_root else None
+  if root is None or not root.is_dir():
+    raise FileNotFoundError(
+        f"suite 'kitti': eval.kitti_root={ecfg.kitti_root!r} is not a directory; expected the "
+        "KITTI raw root holding <date>/<date>_drive_XXXX_sync/ and the calib_*.txt files")
+  split = pathlib.Path(ecfg.kitti_split) if ecfg.kitti_split else root / "splits" / "val.txt"
+  if not split.is_file():
+    raise FileNotFoundError(
+        f"suite 'kitti': split file {split} not found; expected one drive folder name per line "
+        "(e.g. 2011_09_26_drive_0002_sync): the 13 drives of KITTI depth completion's "
+        f"data_depth_annotated/val/ (`ls data_depth_annotated/val > {split}`), or set "
+        "eval.kitti_split")
+  drives = tuple(line.strip() for line in split.read_text().splitlines()
+                 if line.strip() and not line.startswith("#"))
+  if not drives:
+    raise ValueError(f"suite 'kitti': split file {split} lists no drives")
+  for drive in drives:
+    if not list(root.glob(f"*/{drive}")):
+      raise FileNotFoundError(f"suite 'kitti': drive {drive} (listed in {split}) not found as "
+                              f"{root}/<date>/{drive}")
+  return drives
+
+
+def _clip_root(suite: str, key: str, root: str, hint: str) -> str:
+  if not root or not pathlib.Path(root).is_dir():
+    raise FileNotFoundError(f"suite {suite!r}: eval.{key}={root!r} is not a directory; {hint}")
+  return root
+
+
+def _base_source(name: str, config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """The source config of a benchmark suite."""
+  ecfg, dcfg = config.eval, config.data
+  sc = data_config_lib.source_config
+  if name.startswith("synthetic"):
+    cond = name[len("synthetic_"):] if name != "synthetic" else ""
+    if cond and cond not in data_config_lib.SYNTHETIC_CONDITIONS:
+      raise ValueError(f"suite {name!r}: unknown condition {cond!r}; expected one of "
+                       f"{data_config_lib.SYNTHETIC_CONDITIONS}")
+    render_hw = tuple(int(v) for v in ecfg.synthetic.render_hw)
+    if not all(render_hw):
+      render_hw = tuple(int(v) for v in dcfg.image_hw)
+    return sc("synthetic", num_sequences=int(ecfg.synthetic.num_sequences),
+              num_frames=int(ecfg.synthetic.num_frames), image_hw=render_hw,
+              conditions=(cond,) if cond else data_config_lib.SYNTHETIC_CONDITIONS,
+              beams=int(ecfg.synthetic.beams), prompt="lidar", gt="depth")
+  if name == "clips":
+    root = _clip_root(name, "clips_dir", ecfg.clips_dir,
+                      "expected a clip folder or a folder of clip folders (DESIGN §8)")
+    return sc("clip", root=root, beams=int(ecfg.clips_beams), prompt=ecfg.clips_prompt,
+              gt=ecfg.clips_gt, source_beams=int(ecfg.clips_source_beams))
+  if name == "kitti":
+    return sc("kitti_raw", root=ecfg.kitti_root, beams=int(ecfg.kitti_beams), source_beams=64,
+              prompt="lidar", gt="lidar", scenes=_kitti_drives(ecfg))
+  if name == "ddad":
+    root = _clip_root(name, "ddad_root", ecfg.ddad_root,
+                      "expected the val scenes exported with `python -m "
+                      "drivemvs_jax.data.export_ddad --split val --out ROOT`")
+    return sc("ddad", root=root, beams=int(ecfg.ddad_beams), source_beams=128, prompt="lidar",
+              gt="lidar")
+  if name == "waymo":
+    root = _clip_root(name, "waymo_root", ecfg.waymo_root,
+                      "expected the validation segments exported with `python -m "
+                      "drivemvs_jax.data.export_waymo --out ROOT`")
+    return sc("waymo", root=root, beams=int(ecfg.waymo_beams), source_beams=64, prompt="lidar",
+              gt="lidar")
+  raise ValueError(f"suite {name!r}: expected one of {SUITES} (sweeps as NAME or NAME:BASE)")
+
+
+def _data_config(config: ml_collections.ConfigDict, source: ml_collections.ConfigDict
+                 ) -> ml_collections.ConfigDict:
+  data = copy.deepcopy(config.data)
+  ecfg = config.eval
+  with data.unlocked():
+    # The source's key becomes `meta["source"]` (the CSV's source column).
+    name = source.get("inner_reader", source.reader)
+    data.eval_sources = ml_collections.ConfigDict({name: source})
+    data.batch_size = int(ecfg.batch_size)
+    data.worker_count = int(ecfg.worker_count)
+    data.depth_range.eval = "fixed" if ecfg.depth_range == "fixed" else "prompt"
+  return data
+
+
+def recompute_depth_range(arrays: dict[str, np.ndarray], data_config) -> dict[str, np.ndarray]:
+  """Re-derives `depth_range` from the batch's (changed) prompts with the eval rule."""
+  if data_config.depth_range.eval != "prompt":
+    return arrays
+  out = dict(arrays)
+  ranges = np.array(arrays["depth_range"], np.float32, copy=True)
+  for b in range(ranges.shape[0]):
+    valid = np.asarray(arrays["view_valid"][b], bool)
+    ranges[b] = transforms.prompt_depth_range(np.asarray(arrays["prompt"][b])[valid],
+                                              tuple(data_config.depth_range.clamp),
+                                              tuple(data_config.depth_range.fixed))
+  out["depth_range"] = ranges
+  return out
+
+
+def blind_reference(arrays: Arrays, data_config) -> dict[str, np.ndarray]:
+  """The batch with the reference view's prompt removed (`lidar.blind_views`, view 0) and the
+  depth range re-derived from the sources' prompts, as a blind camera would get it."""
+  out = dict(arrays)
+  out["prompt"] = lidar_lib.blind_views(np.asarray(arrays["prompt"]), 0, view_axis=2)
+  return recompute_depth_range(out, data_config)
+
+
+def _split_suite(name: str, ecfg) -> tuple[str, str]:
+  kind, _, base = name.partition(":")
+  if kind in SWEEP_SUITES + ("blind",):
+    base = base or ecfg.sweep_base
+    if base not in BENCHMARK_SUITES:
+      raise ValueError(f"suite {name!r}: base {base!r} must be one of {BENCHMARK_SUITES}")
+    return kind, base
+  if base:
+    raise ValueError(f"suite {name!r}: only {SWEEP_SUITES + ('blind',)} take ':BASE'")
+  return kind, ""
+
+
+def suite_settings(name: str, config: ml_collections.ConfigDict) -> list[Setting]:
+  """The settings evaluated for suite `name` (one for benchmarks, one per value for sweeps)."""
+  config = with_defaults(config)
+  ecfg = config.eval
+  kind, base = _split_suite(name, ecfg)
+  if kind in BENCHMARK_SUITES:
+    return [Setting(name, "", _data_config(config, _base_source(kind, config)))]
+  src = _base_source(base, config)
+  if kind == "blind":
+    data = _data_config(config, src)
+    return [Setting(name, "", data, lambda a, d=data: blind_reference(a, d))]
+  settings = []
+  if kind == "beams":
+    for beams in ecfg.beams_sweep:
+      s = copy.deepcopy(src)
+      s.beams = 0 if int(beams) >= int(s.source_beams) else int(beams)
+      settings.append(Setting(name, str(int(beams)), _data_config(config, s), None, "beams",
+                              int(beams)))
+  elif kind == "occlusion":
+    for ratio in ecfg.occlusion_sweep:
+      if not 0.0 <= float(ratio) <= 1.0:
+        raise ValueError(f"eval.occlusion_sweep: ratio {ratio} not in [0, 1]")
+      s = copy.deepcopy(src)
+      with s.unlocked():
+        s.inner_reader = s.reader
+        s.reader = DEGRADED_READER
+        s.keep_beams = int(s.beams)
+        s.occlusion = float(ratio)
+        s.gt_from_lidar = s.gt == "lidar"
+        s.gt = "depth" if s.gt == "lidar" else s.gt
+        s.beams = 0
+      settings.append(Setting(name, f"{float(ratio):g}", _data_config(config, s), None,
+                              "occlusion", float(ratio)))
+  return settings
+
+
+# ------------------------------------------------------------------------------------------
+# The evaluation loop
+# ------------------------------------------------------------------------------------------
+
+
+class _TaeTracker:
+  """Streaming TAE over consecutive reference frames of each scene (one predictor).
+
+  Consecutive means the same scene and frame id + stride. Each pair's TAE is
+  `metrics.temporal_alignment_error` of the two frames (the mean of both directions); a scene's
+  TAE is the mean over its pairs, i.e. VDA's sum / (2 (N - 1)) over the scene.
+  """
+
+  def __init__(self, scene_poses: Mapping[str, np.ndarray], stride: int):
+    self.scene_poses = scene_poses
+    self.stride = stride
+    self.last = None
+    self.pairs: dict[str, list[float]] = {}
+
+  def add(self, scene: str, frame_id: int, depth: np.ndarray, K: np.ndarray):
+    poses = self.scene_poses.get(scene)
+    if poses is None:
+      return
+    pose = poses[frame_id]
+    last = self.last
+    if last is not None and last[0] == scene and frame_id == last[1] + self.stride:
+      tae = metrics_lib.temporal_alignment_error(np.stack([last[2], depth]),
+                                                 np.stack([last[3], K]), np.stack([last[4], pose]))
+      self.pairs.setdefault(scene, []).append(tae)
+    self.last = (scene, frame_id, depth, K, pose)
+
+  def finish(self, acc: metrics_lib.MetricAccumulator):
+    for scene, values in self.pairs.items():
+      acc.add_tae(scene, float(np.mean(values)))
+
+
+def _scene_poses(data_config) -> dict[str, np.ndarray]:
+  entries = pipeline.build_entries(data_config, "eval")
+  return {seq.scene_id: np.asarray(seq.poses(), np.float64)
+          for e in entries for seq in e["sequences"]}
+
+
+def _summary_json(summary: Mapping[str, float]) -> dict[str, Any]:
+  out: dict[str, Any] = {"MAE": summary["mae"], "AbsRel": summary["abs_rel"],
+                         "tau": summary["tau"]}
+  if "tae" in summary:
+    out["TAE"] = summary["tae"]
+  out["frames"] = int(summary["num_images"])
+  out["frames_skipped"] = int(summary["num_images_skipped"])
+  out["sequences"] = int(summary.get("num_sequences", 0))
+  for k in ("delta2", "delta3", "rmse", "sq_rel"):
+    out[k] = summary[k]
+  return out
+
+
+def _check_output(name: str, suite: str, out: Mapping[str, Any], shape: tuple[int, ...]
+                  ) -> np.ndarray:
+  if "depth" not in out:
+    raise KeyError(f"predictor {name!r} ({suite}): outputs lack 'depth' (found {sorted(out)})")
+  depth = np.asarray(out["depth"], np.float32)
+  if depth.ndim != 4 or depth.shape[:2] != tuple(shape[:2]):
+    raise ValueError(f"predictor {name!r} ({suite}): depth expected [B,T,h,w] with B,T = "
+                     f"{tuple(shape[:2])}, found {depth.shape}")
+  if not np.all(np.isfinite(depth)):
+    raise FloatingPointError(f"predictor {name!r} ({suite}): depth has non-finite values")
+  return depth
+
+
+def _safe_name(text: str) -> str:
+  return re.sub(r"[^A-Za-z0-9._-]+", "_", str(text)).strip("_") or "x"
+
+
+def _upscale(tile: np.ndarray, factor: int) -> np.ndarray:
+  if factor <= 1:
+    return tile
+  return np.repeat(np.repeat(tile, factor, axis=0), factor, axis=1)
+
+
+def _picture(arrays: Arrays, b: int, t: int, preds: Mapping[str, np.ndarray],
+             frame_metrics: Mapping[str, Mapping[str, float]], ecfg, title: str) -> np.ndarray:
+  """image | prompt | GT, then per predictor depth | error | numbers (fixed scales)."""
+  vis_range = tuple(float(v) for v in ecfg.vis_depth_range)
+  gt = np.asarray(arrays["depth"][b, t])
+  h, w = gt.shape
+  factor = max(1, int(math.ceil(200 / w)))
+  up = lambda x: _upscale(x, factor)  # noqa: E731
+  image = visualize.to_uint8_rgb(np.asarray(arrays["images"][b, t, 0]))
+  rows = [[visualize.label(up(image), title[:40]),
+           visualize.label(up(visualize.prompt_overlay(image, arrays["prompt"][b, t, 0],
+                                                       vis_range)), "prompt (reference)"),
+           visualize.label(up(visualize.colourise_depth(gt, vis_range)), "ground truth")]]
+  for name, depth in preds.items():
+    d = np.asarray(depth[b, t])
+    if d.shape != gt.shape:
+      d = metrics_lib.nearest_resize(d, gt.shape)
+    m = frame_metrics[name]
+    rows.append([
+        visualize.label(up(visualize.colourise_depth(d, vis_range)), f"{name}"[:30]),
+        visualize.label(up(visualize.colourise_error(d, gt, float(ecfg.vis_error_max))),
+                        f"|d-gt|/gt, 0-{100 * float(ecfg.vis_error_max):g}%"),
+        visualize.label(visualize.text_tile(
+            [name[:26], f"AbsRel {m['abs_rel']:.2f} %", f"MAE {m['mae']:.3f} m",
+             f"tau {m['tau']:.1f} %"], (h * factor, w * factor)), "frame metrics")])
+  sheet = visualize.grid(rows)
+  bar = visualize.depth_colour_bar(sheet.shape[1], vis_range)
+  return visualize.grid([[sheet], [visualize.label(bar, f"depth (m), inverse scale "
+                                                   f"{vis_range[0]:g}-{vis_range[1]:g}")]])
+
+
+def evaluate_setting(predictors: Mapping[str, Predictor], setting: Setting,
+                     config: ml_collections.ConfigDict, out_dir: pathlib.Path,
+                     csv_acc: metrics_lib.MetricAccumulator, progress: bool = True
+                     ) -> dict[str, dict[str, Any]]:
+  """Runs every predictor over one setting; returns `{predictor: metrics json}`."""
+  ecfg = config.eval
+  data_cfg = setting.data_config
+  ds = pipeline.make_dataset(data_cfg, "eval", seed=int(ecfg.seed))
+  num_batches = len(ds)
+  per_batch = int(data_cfg.batch_size) * int(data_cfg.frames_per_clip)
+  if int(ecfg.max_frames) > 0:
+    num_batches = min(num_batches, -(-int(ecfg.max_frames) // per_batch))
+  ds = ds[:num_batches]
+  iterator = ds.to_iter_dataset(grain.ReadOptions(num_threads=int(ecfg.read_threads),
+                                                  prefetch_buffer_size=2))
+  accs = {name: metrics_lib.MetricAccumulator() for name in predictors}
+  scene_poses = _scene_poses(data_cfg) if ecfg.tae and int(data_cfg.frames_per_clip) else {}
+  taes = {name: _TaeTracker(scene_poses, int(data_cfg.frame_stride)) for name in predictors}
+  num_pics = int(ecfg.num_pictures)
+  picture_batches = set(np.unique(np.round(np.linspace(0, num_batches - 1, num_pics)).astype(
+      int)).tolist()) if num_pics > 0 and num_batches else set()
+  pic_dir = out_dir / "pictures" / _safe_name(setting.suite)
+  if setting.label:
+    pic_dir = pic_dir / _safe_name(setting.label)
+  desc = setting.suite + (f" {setting.sweep_key}={setting.label}" if setting.label else "")
+  for i, batch in enumerate(tqdm.tqdm(iterator, total=num_batches, desc=desc,
+                                      disable=not progress, leave=False)):
+    arrays, meta = pipeline.split_batch(batch)
+    if setting.postprocess is not None:
+      arrays = setting.postprocess(dict(arrays))
+    batch_lib.validate_batch(arrays, require_depth=True)
+    gt = arrays["depth"]
+    b_size, t_size = gt.shape[:2]
+    frame_ids = np.asarray(meta["frame_ids"])
+    rows = []
+    for b in range(b_size):
+      for t in range(t_size):
+        rows.append({"suite": setting.suite, "setting": setting.label,
+                     "source": str(meta["source"][b]), "scene": str(meta["scene"][b]),
+                     "frame": int(frame_ids[b, t, 0]), "t": t, "clip": int(meta["clip"][b]),
+                     "condition": str(meta["condition"][b])})
+    preds, per_image = {}, {}
+    for name, predictor in predictors.items():
+      depth = _check_output(name, desc, predictor.predict(arrays), gt.shape)
+      m = metrics_lib.depth_metrics(depth, gt)
+      accs[name].add(m, rows)
+      csv_acc.add(m, [dict(r, predictor=name) for r in rows])
+      preds[name], per_image[name] = depth, m
+      if scene_poses:
+        for b in range(b_size):
+          for t in range(t_size):
+            taes[name].add(rows[b * t_size + t]["scene"], rows[b * t_size + t]["frame"],
+                           depth[b, t], np.asarray(arrays["K"][b, t, 0], np.float64))
+    if i in picture_batches:
+      fm = {name: {k: float(per_image[name][k][0, 0]) for k in ("abs_rel", "mae", "tau")}
+            for name in predictors}
+      title = f"{rows[0]['scene']} #{rows[0]['frame']}"
+      visualize.write_rgb(pic_dir / f"{_safe_name(rows[0]['scene'])}_{rows[0]['frame']:06d}.png",
+                          _picture(arrays, 0, 0, preds, fm, ecfg, title))
+  results = {}
+  for name in predictors:
+    taes[name].finish(accs[name])
+    summary = _summary_json(accs[name].summary())
+    if setting.sweep_key:
+      summary[setting.sweep_key] = setting.sweep_value
+    results[name] = summary
+  return results
+
+
+def _nest(results: Mapping[str, Mapping[str, Mapping[str, Any]]], sweeps: Mapping[str, bool],
+          predictor_names: Sequence[str]) -> dict[str, Any]:
+  """results[suite][label][predictor] -> the metrics.json nesting (module docstring)."""
+  single = len(predictor_names) == 1
+  out: dict[str, Any] = {}
+  for suite, by_label in results.items():
+    if single:
+      p = predictor_names[0]
+      out[suite] = ({label: r[p] for label, r in by_label.items()} if sweeps[suite]
+                    else by_label[""][p])
+    else:
+      out[suite] = {p: ({label: r[p] for label, r in by_label.items()} if sweeps[suite]
+                        else by_label[""][p]) for p in predictor_names}
+  return out
+
+
+def _fmt(value: Any, digits: int) -> str:
+  return "-" if value is None else f"{value:.{digits}f}"
+
+
+def comparison_table(results: Mapping[str, Mapping[str, Mapping[str, Any]]],
+                     sweep_keys: Mapping[str, str | None]) -> str:
+  """Markdown table: one row per (suite, setting, predictor)."""
+  lines = ["| suite | predictor | MAE (m) | AbsRel (%) | τ<1.25 (%) | TAE (%) | frames |",
+           "|---|---|---:|---:|---:|---:|---:|"]
+  for suite, by_label in results.items():
+    for label, by_pred in by_label.items():
+      name = suite if not label else f"{suite} {sweep_keys[suite]}={label}"
+      for pred, m in by_pred.items():
+        lines.append(f"| {name} | {pred} | {_fmt(m['MAE'], 3)} | {_fmt(m['AbsRel'], 2)} | "
+                     f"{_fmt(m['tau'], 2)} | {_fmt(m.get('TAE'), 3)} | {m['frames']} |")
+  return "\n".join(lines)
+
+
+def run_evaluation(predictors: Mapping[str, Predictor], suites: Sequence[str],
+                   config: ml_collections.ConfigDict | None, out_dir: str | os.PathLike, *,
+                   progress: bool = True, print_table: bool = True) -> dict[str, Any]:
+  """Evaluates every predictor on every suite; writes the outputs (module docstring).
+
+  Args:
+    predictors: name -> Predictor (names become the predictor keys and CSV values).
+    suites: suite names (`SUITES`, sweeps optionally as 'NAME:BASE').
+    config: the experiment config (`data`, optional `eval`, `model`); None for the defaults.
+    out_dir: output folder (created); nothing is written elsewhere.
+    progress: tqdm progress bars.
+    print_table: print the markdown comparison table.
+
+  Returns:
+    The metrics.json dict.
+  """
+  if not predictors:
+    raise ValueError("run_evaluation: no predictors")
+  for name, p in predictors.items():
+    if not isinstance(p, Predictor):
+      raise TypeError(f"predictor {name!r}: expected a name and predict(arrays), found "
+                      f"{type(p).__name__}")
+  config = with_defaults(config)
+  suites = list(suites) or list(config.eval.suites)
+  out = pathlib.Path(out_dir)
+  out.mkdir(parents=True, exist_ok=True)
+  all_settings = {suite: suite_settings(suite, config) for suite in suites}  # fail early
+  csv_acc = metrics_lib.MetricAccumulator()
+  results: dict[str, dict[str, dict[str, Any]]] = {}
+  sweep_keys = {}
+  for suite, settings in all_settings.items():
+    results[suite] = {}
+    sweep_keys[suite] = settings[0].sweep_key
+    for setting in settings:
+      results[suite][setting.label] = evaluate_setting(predictors, setting, config, out,
+                                                       csv_acc, progress)
+    if settings[0].sweep_key:
+      labels = [s.label for s in settings]
+      series = {p: [results[suite][lab][p]["AbsRel"] for lab in labels] for p in predictors}
+      x_title = "LiDAR beams" if settings[0].sweep_key == "beams" else "occlusion ratio (bottom-up)"
+      visualize.write_rgb(out / f"{_safe_name(suite)}.png", visualize.line_plot(
+          series, labels, title=f"AbsRel vs {settings[0].sweep_key} ({suite})", x_title=x_title,
+          y_title="AbsRel (%)"))
+  names = list(predictors)
+  nested = _nest(results, {s: bool(k) for s, k in sweep_keys.items()}, names)
+  (out / "metrics.json").write_text(json.dumps(nested, indent=1))
+  csv_acc.write_csv(out / "frames.csv")
+  table = comparison_table(results, sweep_keys)
+  (out / "metrics.md").write_text(table + "\n")
+  (out / "eval_config.json").write_text(config.eval.to_json(indent=1))
+  if print_table:
+    print(table)
+  return nested
+
+
+# ------------------------------------------------------------------------------------------
+# Command-line entry (eval.py)
+# ------------------------------------------------------------------------------------------
+
+
+def build_predictors(config: ml_collections.ConfigDict, workdirs: Sequence[str] = (),
+                     baselines: Sequence[str] = (), step: int | None = None
+                     ) -> dict[str, Predictor]:
+  """Predictors for `--workdir`s (checkpointed models) and `--baseline`s, with unique names."""
+  from drivemvs_jax import baselines as baselines_lib  # pylint: disable=g-import-not-at-top
+  predictors: dict[str, Predictor] = {}
+
+  def add(p):
+    name, k = p.name, 2
+    while name in predictors:
+      name, k = f"{p.name}_{k}", k + 1
+    p.name = name
+    predictors[name] = p
+
+  for w in workdirs:
+    add(build_model_predictor(w, config, step))
+  for b in baselines:
+    add(baselines_lib.make_baseline(b))
+  if not predictors:
+    raise ValueError("nothing to evaluate: give --workdir and/or --baseline")
+  return predictors
+
+
+def main(config: ml_collections.ConfigDict | None, out: str, workdirs: Sequence[str] = (),
+         baselines: Sequence[str] = (), suites: Sequence[str] = (), step: int | None = None,
+         progress: bool = True) -> dict[str, Any]:
+  """What `eval.py` runs: build the predictors, evaluate, write `out`."""
+  config = with_defaults(config)
+  predictors = build_predictors(config, workdirs, baselines, step)
+  return run_evaluation(predictors, suites or tuple(config.eval.suites), config, out,
+                        progress=progress)
+
+
+__all__ = [
+    "BENCHMARK_SUITES", "DegradedLidarSequence", "ModelPredictor", "Predictor", "SUITES",
+    "SWEEP_SUITES", "Setting", "blind_reference", "build_model_predictor", "build_predictors",
+    "comparison_table", "default_eval_config", "eval_config", "evaluate_setting",
+    "load_config_file", "load_variables", "main", "make_eval_step", "recompute_depth_range",
+    "run_evaluation", "suite_settings", "with_defaults",
+]
