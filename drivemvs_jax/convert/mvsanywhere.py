@@ -1,8 +1,11 @@
 """Converters from MVSAnywhere (and torchvision / antialiased-cnns ResNet-18) PyTorch weights.
 
 Covered here: the matching encoder (`models.matching_encoder.MatchingEncoder`) and the cost
-volume MLP (`models.cost_volume.CostVolume`). The ViT / DPT / patchifier converters live in
-`convert/vit_dpt.py`; a whole-model converter composes both (later).
+volume MLP (`models.cost_volume.CostVolume`); and, composing these with `convert/vit_dpt.py`,
+the whole-model converters onto the DriveMVS parameter tree: a full MVSAnywhere checkpoint
+(`convert_mvsanywhere_checkpoint`) and the partial initialisations from Depth-Anything-V2,
+DINOv2 and ResNet-18 checkpoints (`convert_depth_anything_v2`, `convert_dinov2`,
+`convert_resnet18`).
 
 Source key names (REFERENCE §2, §4.3, §14; vectors README §5):
 * MVSAnywhere matching encoder, `matching_model.` in a full checkpoint, top level in the vector
@@ -21,6 +24,7 @@ Every function returning `(variables, report)` raises on missing or mis-shaped t
 
 from __future__ import annotations
 
+import dataclasses
 import re
 from collections.abc import Mapping
 from typing import Any
@@ -28,6 +32,7 @@ from typing import Any
 import numpy as np
 
 from drivemvs_jax.convert import common
+from drivemvs_jax.convert import vit_dpt
 from drivemvs_jax.geometry import depth_bins
 from drivemvs_jax.models import matching_encoder as me
 
@@ -159,3 +164,227 @@ def convert_cost_volume(state_dict: Mapping[str, np.ndarray], *, prefix: str = "
   map_cost_volume(mapper, prefix, "")
   return mapper.finish(prefix=prefix, allow_missing=(_PACV_ONLY,))
 
+
+
+# ------------------------------------------------------------------------------------------
+# Whole-model converters onto the DriveMVS parameter tree.
+# ------------------------------------------------------------------------------------------
+
+# DriveMVS top-level modules (models/drivemvs.py) and where MVSAnywhere keeps them.
+MVSA_SOURCES = {
+    "matching_encoder": "matching_model.",
+    "cost_volume": "cost_volume.",
+    "mono_encoder": "encoder.model.",
+    "patch_embed": "cost_volume_net.patch_embed.",
+    "combiner": "cost_volume_net.",
+    "decoder": "depth_decoder.",
+}
+# Parameters DriveMVS adds to MVSAnywhere (zero-initialised output projections and their
+# inputs); a converted MVSAnywhere checkpoint leaves them at the template's values.
+NEW_BRANCHES = (
+    r"params/prompt_encoder/.*",
+    r"params/cost_volume/(abs_fc\d+|fusion_abs)/.*",
+    r"params/combiner/(mono_sa|metric_sa|metric_ca)_\d+/.*",
+    r"params/decoder/temporal_\d+/.*",
+)
+# Constant buffers of the MVSAnywhere training losses (not part of the network).
+_MVSA_LOSS_BUFFERS = (r"mv_depth_loss\..*", r"compute_normals\..*", r".*num_batches_tracked")
+
+
+@dataclasses.dataclass
+class ModelConversionReport(common.ConversionReport):
+  """A `ConversionReport` for a whole DriveMVS tree.
+
+  `new`: template leaves without a source in the checkpoint that belong to DriveMVS's own
+  branches (kept at their, zero-initialised, template values); `kept`: other template
+  leaves left unchanged on purpose (partial conversions: everything outside the replaced
+  parts). `missing` is `new + kept`.
+  """
+  new: list[str] = dataclasses.field(default_factory=list)
+  kept: list[str] = dataclasses.field(default_factory=list)
+
+  def __str__(self) -> str:
+    lines = [f"converted {len(self.used)} tensors, skipped {len(self.skipped)} on purpose"]
+    if self.unused:
+      lines.append(f"{len(self.unused)} source tensors unused: " + ", ".join(self.unused))
+    if self.new:
+      tops = sorted({"/".join(p.split("/")[1:3]) for p in self.new})
+      lines.append(f"{len(self.new)} new DriveMVS leaves kept at init: " + ", ".join(tops))
+    if self.kept:
+      tops = sorted({p.split("/")[1] for p in self.kept})
+      lines.append(f"{len(self.kept)} leaves kept from the template in: " + ", ".join(tops))
+    return "\n".join(lines)
+
+
+def _template_tree(template: Mapping[str, Any] | None) -> dict[str, Any] | None:
+  """Unboxed {params, batch_stats} of a DriveMVS template (arrays or ShapeDtypeStructs)."""
+  if template is None:
+    return None
+  template = dict(template)
+  if "params" not in template:
+    raise KeyError(f"template must be a variables dict with 'params' (and 'batch_stats'); "
+                   f"found top-level keys {sorted(template)}")
+  return {k: v for k, v in template.items() if k in ("params", "batch_stats")}
+
+
+def _finish(mapper: common.KeyMapper, template: Mapping[str, Any] | None, *,
+            new_patterns: tuple[str, ...] = (), keep_patterns: tuple[str, ...] = (),
+            allow_unused: tuple[str, ...] = ()) -> tuple[Variables, ModelConversionReport]:
+  variables, report = mapper.finish(allow_missing=new_patterns + keep_patterns,
+                                    allow_unused=allow_unused)
+  new_rx = [re.compile(p) for p in new_patterns]
+  new = [p for p in report.missing if any(rx.fullmatch(p) for rx in new_rx)]
+  kept = [p for p in report.missing if p not in set(new)]
+  del template
+  return variables, ModelConversionReport(used=report.used, unused=report.unused,
+                                          skipped=report.skipped, missing=report.missing,
+                                          new=new, kept=kept)
+
+
+def _num_blocks(state_dict: Mapping[str, np.ndarray], prefix: str) -> int:
+  rx = re.compile(re.escape(prefix) + r"blocks\.(\d+)\.")
+  found = [int(m.group(1)) for k in state_dict if (m := rx.match(k))]
+  if not found:
+    raise KeyError(f"no '{prefix}blocks.<i>.*' tensors: not a DINOv2 ViT under '{prefix}'")
+  return 1 + max(found)
+
+
+def _num_fusers(state_dict: Mapping[str, np.ndarray], prefix: str) -> int:
+  rx = re.compile(re.escape(prefix) + r"cv_feat_fusers\.(\d+)\.0\.weight")
+  return len([k for k in state_dict if rx.fullmatch(k)])
+
+
+def convert_mvsanywhere_checkpoint(state_dict: Mapping[str, np.ndarray], *,
+                                   template: Mapping[str, Any] | None = None
+                                   ) -> tuple[Variables, ModelConversionReport]:
+  """A whole MVSAnywhere `DepthModel` state dict -> DriveMVS variables {params, batch_stats}.
+
+  Key map (REFERENCE §14, vectors README §5): `matching_model.*` -> matching_encoder,
+  `cost_volume.mlp.*` -> cost_volume (buffers `linear_ramp_1d11`, `backprojector.pix_coords_13N`,
+  `projector.eps` checked, then skipped), `encoder.model.*` -> mono_encoder/vit,
+  `cost_volume_net.patch_embed.*` -> patch_embed, `cost_volume_net.{model,cv_feat_fusers}.*`
+  -> combiner (its unused `patch_embed`, `norm`, `mask_token` skipped), `depth_decoder.*` ->
+  decoder. The loss helpers `mv_depth_loss.*`, `compute_normals.*` and every
+  `num_batches_tracked` are skipped on purpose.
+
+  Args:
+    state_dict: flat PyTorch names -> arrays (`common.load_state_dict` unwraps Lightning's
+      `state_dict`).
+    template: DriveMVS variables (`drivemvs.init_variables`); every converted tensor is
+      shape-checked against it. Its leaves for DriveMVS's own branches (`NEW_BRANCHES`:
+      prompt encoder, PACV absolute branch, TCC refinements, temporal layers) have no source
+      and are kept (zero-initialised output projections; listed in `report.new`); any other
+      template leaf without a source raises. Without a template the result holds exactly the
+      converted tensors (enough for the `mvsanywhere` / `vectors` variants).
+
+  Returns:
+    (variables, report); `report.unused` names source tensors that were not consumed.
+
+  Raises:
+    KeyError / ValueError naming the tensor: missing tensors, shape mismatches.
+  """
+  tmpl = _template_tree(template)
+  mapper = common.KeyMapper(state_dict, template=tmpl, source_name="MVSAnywhere checkpoint")
+  map_matching_encoder(mapper, MVSA_SOURCES["matching_encoder"], "matching_encoder")
+  map_cost_volume(mapper, MVSA_SOURCES["cost_volume"], "cost_volume")
+  mono_depth = _num_blocks(state_dict, "encoder.model.")
+  vit_dpt.map_dinov2(mapper, "encoder.model.", "mono_encoder/vit", mono_depth)
+  vit_dpt.map_cv_patch_embed(mapper, MVSA_SOURCES["patch_embed"], "patch_embed")
+  cv_depth = _num_blocks(state_dict, "cost_volume_net.model.")
+  vit_dpt.map_cv_vit(mapper, "cost_volume_net.", "combiner", cv_depth,
+                     num_fusers=_num_fusers(state_dict, "cost_volume_net."))
+  vit_dpt.map_dpt_head(mapper, MVSA_SOURCES["decoder"], "decoder")
+  return _finish(mapper, tmpl, new_patterns=NEW_BRANCHES if tmpl is not None else (),
+                 allow_unused=_MVSA_LOSS_BUFFERS)
+
+
+def _require_template(template: Mapping[str, Any] | None, what: str) -> dict[str, Any]:
+  tmpl = _template_tree(template)
+  if tmpl is None:
+    raise ValueError(f"converting {what} is a partial initialisation: pass the DriveMVS "
+                     "variables to fill in as `template`")
+  return tmpl
+
+
+def _others(tmpl: Mapping[str, Any], replaced: tuple[str, ...]) -> tuple[str, ...]:
+  """Regexes for every template top-level module not in `replaced` (kept as they are)."""
+  tops = sorted({name for coll in tmpl.values() for name in coll})
+  return tuple(rf"(params|batch_stats)/{re.escape(t)}/.*" for t in tops if t not in replaced)
+
+
+def convert_depth_anything_v2(state_dict: Mapping[str, np.ndarray], *,
+                              template: Mapping[str, Any], decoder: bool = True
+                              ) -> tuple[Variables, ModelConversionReport]:
+  """Depth-Anything-V2 (`pretrained.*`, `depth_head.*`; ViT-S/B/L) into a DriveMVS template.
+
+  `pretrained.*` -> mono_encoder/vit (all blocks, final norm, patch embed); with `decoder`,
+  `depth_head.{projects, resize_layers, scratch.layer*_rn, scratch.refinenet*}` -> decoder
+  (DA-V2's own `scratch.output_conv*` head is a different one and is skipped; MVSAnywhere's
+  depth and sky heads and the temporal layers keep the template's values). Everything else
+  keeps the template's values. Shapes must match the template's config (e.g. ViT-L weights
+  need a ViT-L mono encoder).
+  """
+  tmpl = _require_template(template, "Depth-Anything-V2 weights")
+  mapper = common.KeyMapper(state_dict, template=tmpl, source_name="Depth-Anything-V2")
+  depth = _num_blocks(state_dict, "pretrained.")
+  vit_dpt.map_dinov2(mapper, "pretrained.", "mono_encoder/vit", depth)
+  replaced = ("mono_encoder",)
+  keep = ()
+  if decoder:
+    vit_dpt.map_dpt_head(mapper, "depth_head.", "decoder", output_heads=False, sky_heads=False)
+    replaced += ("decoder",)
+    keep = (r"params/decoder/(output_convs|sky_convs)_\d+/.*",)
+  else:
+    mapper.skip(r"depth_head\..*")
+  return _finish(mapper, tmpl, new_patterns=NEW_BRANCHES, keep_patterns=keep + _others(
+      tmpl, replaced))
+
+
+def convert_dinov2(state_dict: Mapping[str, np.ndarray], *, template: Mapping[str, Any],
+                   targets: tuple[str, ...] = ("mono_encoder", "combiner"), prefix: str = ""
+                   ) -> tuple[Variables, ModelConversionReport]:
+  """A DINOv2 hub checkpoint (keys without prefix) into a DriveMVS template.
+
+  Args:
+    state_dict: `dinov2_vit{s,b,l}14_pretrain.pth` weights (`cls_token`, `pos_embed`,
+      `patch_embed.proj.*`, `blocks.{i}.*`, `norm.*`, `mask_token`).
+    template: DriveMVS variables to fill in.
+    targets: 'mono_encoder' (the whole ViT) and/or 'combiner' (cls token, pos embed and the
+      blocks; the combiner has no patch embed and no final norm). The combiner's fusers and
+      refinement branches keep the template's values.
+    prefix: key prefix of the ViT in `state_dict` ('' for hub files).
+  """
+  tmpl = _require_template(template, "DINOv2 weights")
+  bad = [t for t in targets if t not in ("mono_encoder", "combiner")]
+  if bad or not targets:
+    raise ValueError(f"targets must be a non-empty subset of ('mono_encoder', 'combiner'), "
+                     f"found {targets}")
+  mapper = common.KeyMapper(state_dict, template=tmpl, source_name="DINOv2 checkpoint")
+  depth = _num_blocks(state_dict, prefix)
+  keep: tuple[str, ...] = ()
+  if "mono_encoder" in targets:
+    vit_dpt.map_dinov2(mapper, prefix, "mono_encoder/vit", depth)
+  if "combiner" in targets:
+    # A second KeyMapper pass over the same tensors: the mapper marks them used once.
+    vit_dpt.map_dinov2(mapper, prefix, "combiner", depth, patch_embed=False, final_norm=False)
+    keep = (r"params/combiner/fusers_\d+/.*",)
+  return _finish(mapper, tmpl, new_patterns=NEW_BRANCHES,
+                 keep_patterns=keep + _others(tmpl, targets))
+
+
+def convert_resnet18(state_dict: Mapping[str, np.ndarray], *, template: Mapping[str, Any]
+                     ) -> tuple[Variables, ModelConversionReport]:
+  """An (anti-aliased) ResNet-18 (torchvision names) into a DriveMVS template.
+
+  conv1, bn1 and layer1 -> matching_encoder (the antialiased `maxpool.1.filt` is checked);
+  the matching head (1x1 / 3x3 convs, no ImageNet counterpart), layer2-4 and fc are not used;
+  everything else keeps the template's values.
+  """
+  tmpl = _require_template(template, "ResNet-18 weights")
+  mapper = common.KeyMapper(state_dict, template=tmpl, source_name="ResNet-18 checkpoint")
+  map_matching_encoder(mapper, "", "matching_encoder", key_style="resnet")
+  keep = (r"params/matching_encoder/head_conv(1x1|3x3)/.*",) + _others(tmpl,
+                                                                      ("matching_encoder",))
+  return _finish(mapper, tmpl, new_patterns=NEW_BRANCHES, keep_patterns=keep,
+                 allow_unused=(r"(layer[234]|fc)\..*", r".*num_batches_tracked",
+                               r"maxpool\.1\.filt"))

@@ -17,6 +17,13 @@ Every converter returns (params, report) where params is the module's `params` c
 `template` (the module's initialised or `jax.eval_shape`d variables) every tensor is
 shape-checked and any model parameter without a source raises, naming it.
 
+Scanned blocks: the mappers always write the per-block layout (`blocks_{i}`). A `template`
+in the scanned layout (`blocks_scan_{start}_{stop-1}`, models built with `scan_blocks=True`)
+is checked per block and the result is stacked into the template's layout, so the converters
+return what the model expects either way. `to_scanned_layout(params, model_config)` /
+`from_scanned_layout(params)` convert a whole DriveMVS tree (`mono_encoder/vit`, `combiner`);
+`block_layout` / `apply_block_layout` do the same for any tree (e.g. another converter's).
+
 Flax target layout (see the modules): Conv kernel (kh, kw, in, out); Dense kernel (in, out);
 ConvTransposeKS kernel (s, s, in, out) = PyTorch (in, out, s, s) transposed (2, 3, 0, 1) with no
 flip (layers.ConvTransposeKS computes the PyTorch formula directly); LayerNorm weight -> scale.
@@ -29,6 +36,7 @@ from typing import Any, Dict, Mapping, Optional, Sequence, Tuple
 import numpy as np
 
 from drivemvs_jax.convert import common
+from drivemvs_jax.models import vit
 
 StateDict = Mapping[str, np.ndarray]
 Template = Optional[Mapping[str, Any]]
@@ -100,6 +108,109 @@ def dinov2_arch(state_dict: StateDict, prefix: str) -> Dict[str, Any]:
   depth = 1 + max(int(m.group(1)) for k in state_dict if (m := rx.match(k)))
   return dict(embed_dim=int(width), depth=int(depth), mlp_ratio=hidden / width,
               num_heads=DINOV2_HEADS_BY_WIDTH.get(int(width)))
+
+
+# ----------------------------------------------------------------------------------------------
+# Per-block <-> scanned block layouts of whole trees.
+# ----------------------------------------------------------------------------------------------
+
+TreePath = Tuple[str, ...]
+BlockLayout = Dict[TreePath, Tuple[vit.BlockRun, ...]]
+
+
+def _is_module_dict(x: Any) -> bool:
+  return isinstance(x, Mapping)
+
+
+def block_layout(tree: Mapping[str, Any]) -> BlockLayout:
+  """{path of a module's params dict: its scanned runs} for every dict with `blocks_scan_*`.
+
+  Works on variables ({'params': ...}) or bare params, arrays / ShapeDtypeStructs / boxes.
+  An empty result means the tree is in the per-block layout.
+  """
+  out: BlockLayout = {}
+
+  def visit(node: Mapping[str, Any], path: TreePath) -> None:
+    runs = vit.scanned_runs(node)
+    if runs:
+      out[path] = runs
+    for k, v in node.items():
+      if _is_module_dict(v):
+        visit(v, path + (str(k),))
+
+  visit(tree, ())
+  return out
+
+
+def from_scanned_layout(tree: Mapping[str, Any]) -> Dict[str, Any]:
+  """Unstacks every scanned run anywhere in `tree` (the per-block layout; config-free)."""
+  node = vit.unstack_scanned_blocks(tree) if vit.scanned_runs(tree) else dict(tree)
+  return {k: from_scanned_layout(v) if _is_module_dict(v) else v for k, v in node.items()}
+
+
+def apply_block_layout(tree: Mapping[str, Any], layout: BlockLayout) -> Dict[str, Any]:
+  """`tree` (either layout) in `layout`: unstacked everywhere, then stacked at layout's paths.
+
+  Raises:
+    KeyError: a layout path is not in the tree, naming it.
+  """
+  out = from_scanned_layout(tree)
+  for path, runs in sorted(layout.items(), key=lambda kv: len(kv[0])):
+    node, parent = out, None
+    for depth, k in enumerate(path):
+      if not _is_module_dict(node) or k not in node:
+        raise KeyError(f"apply_block_layout: no '{'/'.join(path[:depth + 1])}' in the tree "
+                       f"(has {sorted(node) if _is_module_dict(node) else type(node).__name__})")
+      parent, node = node, node[k]
+    stacked = vit.stack_scanned_blocks(node, runs)
+    if parent is None:
+      out = stacked
+    else:
+      parent[path[-1]] = stacked
+  return out
+
+
+def per_block_template(template: Template) -> Tuple[Template, BlockLayout]:
+  """(the template in the per-block layout, its block layout): what a KeyMapper can check
+  against, and what `apply_block_layout` must restore on the converted params."""
+  if template is None:
+    return None, {}
+  return from_scanned_layout(template), block_layout(template)
+
+
+def drivemvs_block_layout(model_config: Any) -> BlockLayout:
+  """The scanned layout of a DriveMVS params tree for `model_config` (variants.model_config):
+  `mono_encoder/vit` one run of all blocks, `combiner` one run per stretch between fuse points."""
+  mono, comb = model_config.mono, model_config.combiner
+  return {
+      ("mono_encoder", "vit"): vit.block_runs(int(mono.depth)),
+      ("combiner",): vit.block_runs(int(comb.depth), tuple(comb.fuse_blocks)),
+  }
+
+
+def _params_root(tree: Mapping[str, Any]) -> TreePath:
+  return ("params",) if "params" in tree else ()
+
+
+def to_scanned_layout(params: Mapping[str, Any], model_config: Any) -> Dict[str, Any]:
+  """A DriveMVS params tree (or variables) in the layout of `scan_blocks=True`.
+
+  Args:
+    params: the model's params (or {'params': ...} variables) in either layout, e.g. from
+      `convert/mvsanywhere.py` (per-block `mono_encoder/vit/blocks_{i}`, `combiner/blocks_{i}`).
+    model_config: the model config (`variants.model_config(...)`): mono.depth,
+      combiner.depth, combiner.fuse_blocks give the runs.
+  """
+  root = _params_root(params)
+  layout = {root + path: runs for path, runs in drivemvs_block_layout(model_config).items()}
+  return apply_block_layout(params, layout)
+
+
+def to_model_layout(params: Mapping[str, Any], model_config: Any) -> Dict[str, Any]:
+  """`params` in the layout the model of `model_config` expects (its `scan_blocks` field)."""
+  if model_config.get("scan_blocks", False):
+    return to_scanned_layout(params, model_config)
+  return from_scanned_layout(params)
 
 
 # ----------------------------------------------------------------------------------------------
@@ -227,11 +338,12 @@ def convert_dinov2(state_dict: StateDict, *, prefix: Optional[str] = None,
   if prefix is None:
     prefix = detect_prefix(state_dict, "cls_token", DINOV2_PREFIXES)
   depth = dinov2_arch(state_dict, prefix)["depth"]
-  mapper = common.KeyMapper(state_dict, template=_as_variables(template),
+  template, layout = per_block_template(_as_variables(template))
+  mapper = common.KeyMapper(state_dict, template=template,
                             source_name=f"DINOv2 ('{prefix}')")
   map_dinov2(mapper, prefix, "", depth, patch_embed=patch_embed, final_norm=final_norm)
   variables, report = mapper.finish(prefix=prefix)
-  return _params_only(variables), report
+  return _params_only(apply_block_layout(variables, layout)), report
 
 
 def convert_mono_encoder(state_dict: StateDict, *, prefix: Optional[str] = None,
@@ -241,11 +353,12 @@ def convert_mono_encoder(state_dict: StateDict, *, prefix: Optional[str] = None,
   if prefix is None:
     prefix = detect_prefix(state_dict, "cls_token", DINOV2_PREFIXES)
   depth = dinov2_arch(state_dict, prefix)["depth"]
-  mapper = common.KeyMapper(state_dict, template=_as_variables(template),
+  template, layout = per_block_template(_as_variables(template))
+  mapper = common.KeyMapper(state_dict, template=template,
                             source_name=f"mono encoder ('{prefix}')")
   map_dinov2(mapper, prefix, "vit", depth)
   variables, report = mapper.finish(prefix=prefix)
-  return _params_only(variables), report
+  return _params_only(apply_block_layout(variables, layout)), report
 
 
 def convert_dpt_head(state_dict: StateDict, *, prefix: Optional[str] = None,
@@ -281,12 +394,13 @@ def convert_cv_encoder(state_dict: StateDict, *, prefix: str = "cost_volume_net.
   Result: {'patch_embed': ..., 'vit': {cls_token, pos_embed, blocks_i, fusers_m}}.
   """
   depth = dinov2_arch(state_dict, f"{prefix}model.")["depth"]
-  mapper = common.KeyMapper(state_dict, template=_as_variables(template),
+  template, layout = per_block_template(_as_variables(template))
+  mapper = common.KeyMapper(state_dict, template=template,
                             source_name=f"CV encoder ('{prefix}')")
   map_cv_patch_embed(mapper, f"{prefix}patch_embed.", "patch_embed")
   map_cv_vit(mapper, prefix, "vit", depth)
   variables, report = mapper.finish(prefix=prefix)
-  return _params_only(variables), report
+  return _params_only(apply_block_layout(variables, layout)), report
 
 
 def convert_mvsanywhere_vit_dpt(state_dict: StateDict, *, template: Template = None,
@@ -314,6 +428,7 @@ def convert_mvsanywhere_vit_dpt(state_dict: StateDict, *, template: Template = N
     if missing:
       raise KeyError(f"template params have no {missing}; top-level names: {sorted(tparams)}")
     sub_template = {"params": {n: tparams[n] for n in names}}
+  sub_template, layout = per_block_template(sub_template)
   mono_depth = dinov2_arch(state_dict, "encoder.model.")["depth"]
   cv_depth = dinov2_arch(state_dict, "cost_volume_net.model.")["depth"]
   mapper = common.KeyMapper(state_dict, template=sub_template,
@@ -324,4 +439,4 @@ def convert_mvsanywhere_vit_dpt(state_dict: StateDict, *, template: Template = N
   map_dpt_head(mapper, "depth_decoder.", decoder_name)
   mapper.skip(r"(?!encoder\.|cost_volume_net\.|depth_decoder\.).*")
   variables, report = mapper.finish()
-  return _params_only(variables), report
+  return _params_only(apply_block_layout(variables, layout)), report

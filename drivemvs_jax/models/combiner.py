@@ -2,7 +2,9 @@
 
 DESIGN §4.6, paper §3.3. `TripleCuesCombiner` extends MVSAnywhere's `CostVolumeViT`
 (models/cv_encoder.py) and keeps its parameter names (`cls_token`, `pos_embed`, `blocks_{i}`,
-`fusers_{m}`), so MVSAnywhere / DINOv2 weights load into it unchanged. Before each fuse block
+`fusers_{m}`; with `scan_blocks=True` the runs of blocks between fuse points become
+`blocks_scan_{start}_{stop-1}` with stacked params, see models/cv_encoder.py), so MVSAnywhere /
+DINOv2 weights load into it unchanged. Before each fuse block
 (2, 5, 8, 11; merge m = 0..3) it runs:
 
 1. mono refine    F'mono = F_mono + SA_m(F_mono)           on [mono cls; mono tokens];
@@ -244,7 +246,7 @@ class TripleCuesCombiner(cv_encoder.CostVolumeViT):
     aux: Dict[str, Array] = {"pos_embed_interpolated": pos, "block0_input": x}
     fuse_at = {blk: m for m, blk in enumerate(self.fuse_blocks)}
     outputs: List[TokenLayer] = []
-    for i in range(self.depth):
+    for i, stop in self.block_runs():  # runs start at 0 and at each fuse block
       if i in fuse_at:
         m = fuse_at[i]
         mono_patch, mono_cls = mono_feats[m]
@@ -263,10 +265,8 @@ class TripleCuesCombiner(cv_encoder.CostVolumeViT):
           ca = jnp.concatenate([jnp.zeros_like(ca[:, :1]), ca], axis=1)  # cls: no CA
           aux[f"metric_ca/before_block{i:02d}"] = ca
           x = x + ca.astype(x.dtype)
-      x = self.block(i)(x)
-      aux[f"block_output_{i:02d}"] = x
-      if i in self.output_blocks:
-        outputs.append((x[:, 1:], x[:, 0]))
+      x, block_outputs = self.run_blocks(i, stop, x)
+      self.collect_outputs(i, block_outputs, aux, outputs)
     return outputs, aux
 
   @nn.nowrap

@@ -10,6 +10,11 @@ with no final LayerNorm.
 The Triple-Cues Combiner extends `CostVolumeViT`: it keeps the param names (`cls_token`,
 `pos_embed`, `blocks_{i}` = vit.Block, `fusers_{m}`) so MVSAnywhere weights load into it, and
 the block loop below is written out so the extra merge steps slot in at the fuse points.
+
+With `scan_blocks=True` each homogeneous run of blocks between fuse points (`vit.block_runs(
+depth, fuse_blocks)`: [0, 2), [2, 5), [5, 8), [8, 11), [11, 12) for MVSAnywhere) is one
+`nn.scan` named `blocks_scan_{start}_{stop-1}` with stacked params (see models/vit.py); the
+outputs and the aux entries are the same as with `blocks_{i}`.
 """
 from __future__ import annotations
 
@@ -108,7 +113,10 @@ class CostVolumeViT(nn.Module):
       `mono_feats` passed to __call__ (MVSAnywhere: blocks (2, 5, 8, 11) with mono layers
       4, 5, 8, 11).
     output_blocks: blocks whose outputs are returned (2, 5, 8, 11).
-  Params: cls_token, pos_embed, blocks_{i} (vit.Block), fusers_{m} (Dense mono C -> C).
+    scan_blocks: run each run of blocks between fuse points as one `nn.scan` (params
+      `blocks_scan_{start}_{stop-1}`, stacked on a leading "layers" axis).
+  Params: cls_token, pos_embed, blocks_{i} (vit.Block) or blocks_scan_{start}_{stop-1},
+  fusers_{m} (Dense mono C -> C).
   """
   embed_dim: int = 768
   depth: int = 12
@@ -121,6 +129,7 @@ class CostVolumeViT(nn.Module):
   attention_impl: Optional[str] = None
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
+  scan_blocks: bool = False
 
   @nn.nowrap
   def embed_tokens(self, tokens: Array, grid_hw: Tuple[int, int]) -> Tuple[Array, Array]:
@@ -151,9 +160,32 @@ class CostVolumeViT(nn.Module):
 
   @nn.nowrap
   def block(self, i: int) -> vit.Block:
+    return self._make_block(f"blocks_{i}")
+
+  @nn.nowrap
+  def _make_block(self, name: str) -> vit.Block:
     return vit.Block(self.embed_dim, self.num_heads, self.mlp_ratio,
                      attention_impl=self.attention_impl, dtype=self.dtype,
-                     param_dtype=self.param_dtype, name=f"blocks_{i}")
+                     param_dtype=self.param_dtype, name=name)
+
+  @nn.nowrap
+  def block_runs(self) -> Tuple[vit.BlockRun, ...]:
+    """[start, stop) runs of blocks between the fuse points."""
+    return vit.block_runs(self.depth, self.fuse_blocks)
+
+  @nn.nowrap
+  def run_blocks(self, start: int, stop: int, x: Array) -> Tuple[Array, List[Array]]:
+    """Blocks [start, stop) (a run of `block_runs`) on x [B, 1+L, C]: (x, per-block outputs)."""
+    return vit.run_blocks(self._make_block, start, stop, x, self.scan_blocks)
+
+  @nn.nowrap
+  def collect_outputs(self, start: int, block_outputs: Sequence[Array], aux: Dict[str, Array],
+                      outputs: List[TokenLayer]) -> None:
+    """Records `block_output_{i:02d}` in aux and appends the output blocks' (patch, cls)."""
+    for i, y in enumerate(block_outputs, start):
+      aux[f"block_output_{i:02d}"] = y
+      if i in self.output_blocks:
+        outputs.append((y[:, 1:], y[:, 0]))
 
   @nn.compact
   def __call__(self, tokens: Array, grid_hw: Tuple[int, int], mono_feats: Sequence[TokenLayer]
@@ -180,15 +212,13 @@ class CostVolumeViT(nn.Module):
     aux: Dict[str, Array] = {"pos_embed_interpolated": pos, "block0_input": x}
     fuse_at = {blk: m for m, blk in enumerate(self.fuse_blocks)}
     outputs: List[TokenLayer] = []
-    for i in range(self.depth):
-      if i in fuse_at:
-        fused = self.fuse(fuse_at[i], mono_feats[fuse_at[i]])
-        aux[f"fuser_out/before_block{i:02d}"] = fused
+    for start, stop in self.block_runs():
+      if start in fuse_at:
+        fused = self.fuse(fuse_at[start], mono_feats[fuse_at[start]])
+        aux[f"fuser_out/before_block{start:02d}"] = fused
         x = x + fused.astype(x.dtype)
-      x = self.block(i)(x)
-      aux[f"block_output_{i:02d}"] = x
-      if i in self.output_blocks:
-        outputs.append((x[:, 1:], x[:, 0]))
+      x, block_outputs = self.run_blocks(start, stop, x)
+      self.collect_outputs(start, block_outputs, aux, outputs)
     return outputs, aux
 
 
@@ -200,6 +230,7 @@ class CostVolumeEncoder(nn.Module):
     num_ch_outs, num_ch_proj: patchifier widths.
     patch_mono_layers: positions in `mono_feats` of the mono layers fed to the patchifier.
     fuse_mono_layers: positions in `mono_feats` of the layers fused before the fuse blocks.
+    scan_blocks: CostVolumeViT.scan_blocks.
   Params: patch_embed (CostVolumePatchEmbed), vit (CostVolumeViT).
   """
   embed_dim: int = 768
@@ -215,6 +246,7 @@ class CostVolumeEncoder(nn.Module):
   attention_impl: Optional[str] = None
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
+  scan_blocks: bool = False
 
   @nn.compact
   def __call__(self, cost_volume: Array, mono_feats: Sequence[TokenLayer]
@@ -232,7 +264,8 @@ class CostVolumeEncoder(nn.Module):
         mono_feats[self.patch_mono_layers[1]][0])
     cv_vit = CostVolumeViT(self.embed_dim, self.depth, self.num_heads, self.mlp_ratio,
                            self.fuse_blocks, self.output_blocks,
-                           attention_impl=self.attention_impl, name="vit", **kw)
+                           attention_impl=self.attention_impl, scan_blocks=self.scan_blocks,
+                           name="vit", **kw)
     outputs, aux = cv_vit(tokens, grid, [mono_feats[j] for j in self.fuse_mono_layers])
     aux = dict(aux, patch_embed_tokens=tokens, patch_hw=grid)
     return outputs, aux

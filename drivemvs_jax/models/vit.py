@@ -11,15 +11,26 @@ one.
 Parameter names (`cls_token`, `pos_embed`, `patch_embed/proj`, `blocks_{i}/{norm1, attn/qkv,
 attn/proj, ls1, norm2, mlp/fc1, mlp/fc2, ls2}`, `norm`) mirror the PyTorch state dict, see
 `drivemvs_jax/convert/vit_dpt.py`.
+
+Scanned blocks (`scan_blocks=True`): a run of consecutive blocks [start, stop) is one
+`nn.scan` over a single `Block` whose params are stacked along a leading axis of length
+stop - start, logical axis name "layers" (`LAYERS`); the run is named
+`blocks_scan_{start}_{stop-1}` (so `blocks_scan_0_11` for a plain 12-block ViT) and its leaves
+are the `blocks_{i}` leaves stacked in block order. XLA then compiles one block body per run
+instead of one per block (the compile time of the backward drops about 4x for 12 blocks); the
+outputs are the same. `stack_scanned_blocks` / `unstack_scanned_blocks` convert between the
+two layouts (the converters write the per-block one), `block_runs` says where runs break.
 """
 from __future__ import annotations
 
 import math
-from typing import Any, Dict, List, Optional, Sequence, Tuple
+import re
+from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
 
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from drivemvs_jax.models import layers
 
@@ -44,6 +55,8 @@ LN_EPS = 1e-6
 PATCH_SIZE = 14
 POS_GRID = 37  # img_size 518 / patch 14
 INTERPOLATE_OFFSET = 0.1
+# Logical axis name of the stacked-block axis of scanned runs (sharding rule: ("layers", None)).
+LAYERS = "layers"
 
 
 def dot_product_attention(q: Array, k: Array, v: Array, mask: Optional[Array] = None,
@@ -179,6 +192,182 @@ class Block(nn.Module):
     return x + h
 
 
+# --------------------------------------------------------------------------------------------
+# Runs of blocks, plain or under nn.scan, and the two parameter layouts.
+# --------------------------------------------------------------------------------------------
+
+_BLOCK_NAME = re.compile(r"blocks_(\d+)")
+_SCANNED_NAME = re.compile(r"blocks_scan_(\d+)_(\d+)")
+BlockRun = Tuple[int, int]  # [start, stop)
+
+
+def scanned_run_name(start: int, stop: int) -> str:
+  """Name of the scanned run of blocks [start, stop): `blocks_scan_{start}_{stop-1}`."""
+  return f"blocks_scan_{start}_{stop - 1}"
+
+
+def block_runs(depth: int, split_before: Sequence[int] = ()) -> Tuple[BlockRun, ...]:
+  """Homogeneous runs [start, stop) of `depth` blocks, broken before each of `split_before`.
+
+  E.g. block_runs(12, (2, 5, 8, 11)) = ((0, 2), (2, 5), (5, 8), (8, 11), (11, 12)): the runs
+  between the fuse points of the CV ViT / combiner.
+  """
+  if depth < 1:
+    raise ValueError(f"block_runs: depth must be >= 1, got {depth}")
+  bad = [b for b in split_before if not 0 <= int(b) < depth]
+  if bad:
+    raise ValueError(f"block_runs: split points {bad} outside [0, {depth})")
+  cuts = sorted({0, depth} | {int(b) for b in split_before})
+  return tuple(zip(cuts[:-1], cuts[1:]))
+
+
+def _scan_step(block: nn.Module, x: Array, _: Any) -> Tuple[Array, Array]:
+  y = block(x)
+  return y, y  # carry, per-step output (the block output)
+
+
+def run_blocks(make_block: Callable[[str], nn.Module], start: int, stop: int, x: Array,
+               scan: bool) -> Tuple[Array, List[Array]]:
+  """Runs blocks [start, stop) on x, one module per block or one scanned module.
+
+  Call inside a compact method (or a nowrap helper of one): the blocks become children of
+  the calling module.
+
+  Args:
+    make_block: name -> a Block (same hyper-parameters for every block of the run).
+    start, stop: the run.
+    x: [B, L, C] residual stream.
+    scan: False: blocks `blocks_{i}`; True: one `nn.scan` named `scanned_run_name(start,
+      stop)` with params stacked on a leading "layers" axis.
+
+  Returns:
+    (x after the run, [each block's output [B, L, C], in block order]).
+  """
+  if stop <= start:
+    raise ValueError(f"run_blocks: empty run [{start}, {stop})")
+  if not scan:
+    outputs = []
+    for i in range(start, stop):
+      x = make_block(f"blocks_{i}")(x)
+      outputs.append(x)
+    return x, outputs
+  scanned = nn.scan(_scan_step, variable_axes={"params": 0}, split_rngs={"params": True},
+                    length=stop - start, metadata_params={nn.PARTITION_NAME: LAYERS})
+  x, per_block = scanned(make_block(scanned_run_name(start, stop)), x, None)
+  return x, [per_block[j] for j in range(stop - start)]
+
+
+def _is_box(x: Any) -> bool:
+  return isinstance(x, nn.LogicallyPartitioned)
+
+
+def _stack_leaves(leaves: Sequence[Any], where: str) -> Any:
+  """Stacks per-block leaves (arrays, ShapeDtypeStructs or boxed) on a new leading axis."""
+  first = leaves[0]
+  if _is_box(first):
+    if any(not _is_box(l) or tuple(l.names) != tuple(first.names) for l in leaves):
+      raise ValueError(f"stack_scanned_blocks: {where}: blocks disagree on logical axes")
+    value = _stack_leaves([l.value for l in leaves], where)
+    return first.replace(value=value, names=(LAYERS,) + tuple(first.names))
+  shapes = {tuple(l.shape) for l in leaves}
+  dtypes = {l.dtype for l in leaves}
+  if len(shapes) != 1 or len(dtypes) != 1:
+    raise ValueError(f"stack_scanned_blocks: {where}: blocks differ in shape/dtype: "
+                     f"{sorted(shapes)} {sorted(map(str, dtypes))}")
+  if isinstance(first, jax.ShapeDtypeStruct):
+    return jax.ShapeDtypeStruct((len(leaves),) + tuple(first.shape), first.dtype)
+  if isinstance(first, jax.Array):
+    return jnp.stack(leaves)
+  return np.stack([np.asarray(l) for l in leaves])
+
+
+def _unstack_leaf(leaf: Any, n: int, where: str) -> List[Any]:
+  if _is_box(leaf):
+    if not leaf.names or leaf.names[0] != LAYERS:
+      raise ValueError(f"unstack_scanned_blocks: {where}: leading logical axis is "
+                       f"{leaf.names[:1]}, expected ('{LAYERS}',)")
+    return [leaf.replace(value=v, names=tuple(leaf.names[1:]))
+            for v in _unstack_leaf(leaf.value, n, where)]
+  if not leaf.shape or leaf.shape[0] != n:
+    raise ValueError(f"unstack_scanned_blocks: {where}: leading axis {tuple(leaf.shape)[:1]} "
+                     f"is not the run length {n}")
+  if isinstance(leaf, jax.ShapeDtypeStruct):
+    return [jax.ShapeDtypeStruct(tuple(leaf.shape[1:]), leaf.dtype)] * n
+  return [leaf[j] for j in range(n)]
+
+
+def stack_scanned_blocks(params: Mapping[str, Any], runs: Sequence[BlockRun]
+                         ) -> Dict[str, Any]:
+  """Per-block layout -> scanned layout, for one module's params (a ViT, CV ViT, combiner).
+
+  Args:
+    params: the module's params dict holding `blocks_{i}` (plus anything else, kept as is).
+      Leaves may be numpy / jax arrays, ShapeDtypeStructs or LogicallyPartitioned boxes
+      (which get the leading "layers" name).
+    runs: [start, stop) runs to stack (see `block_runs`); every `blocks_{i}` of params must lie
+      in exactly one run.
+
+  Returns:
+    A new dict with `blocks_scan_{start}_{stop-1}` (leaves stacked on axis 0) in place of
+    the runs' `blocks_{i}`.
+
+  Raises:
+    KeyError: a run's block is missing, naming it; ValueError: a block outside every run or
+    blocks that do not stack (different shapes).
+  """
+  out = dict(params)
+  for start, stop in runs:
+    names = [f"blocks_{i}" for i in range(start, stop)]
+    missing = [n for n in names if n not in params]
+    if missing:
+      raise KeyError(f"stack_scanned_blocks: run [{start}, {stop}) needs {missing}; the params "
+                     f"have {sorted(params)}")
+    trees = [params[n] for n in names]
+    structure = jax.tree.structure(trees[0], is_leaf=_is_box)
+    for n, t in zip(names, trees):
+      if jax.tree.structure(t, is_leaf=_is_box) != structure:
+        raise ValueError(f"stack_scanned_blocks: '{n}' has other leaves than '{names[0]}'")
+    leaves = [jax.tree.leaves(t, is_leaf=_is_box) for t in trees]
+    paths = [jax.tree_util.keystr(p) for p, _ in
+             jax.tree_util.tree_flatten_with_path(trees[0], is_leaf=_is_box)[0]]
+    stacked = [_stack_leaves([l[k] for l in leaves], f"{scanned_run_name(start, stop)}{paths[k]}")
+               for k in range(len(paths))]
+    for n in names:
+      del out[n]
+    out[scanned_run_name(start, stop)] = jax.tree.unflatten(structure, stacked)
+  left = sorted(k for k in out if _BLOCK_NAME.fullmatch(k))
+  if left:
+    raise ValueError(f"stack_scanned_blocks: {left} are in no run of {list(runs)}")
+  return out
+
+
+def scanned_runs(params: Mapping[str, Any]) -> Tuple[BlockRun, ...]:
+  """The [start, stop) runs of the `blocks_scan_*` entries of one module's params, sorted."""
+  runs = []
+  for k in params:
+    m = _SCANNED_NAME.fullmatch(k)
+    if m:
+      runs.append((int(m.group(1)), int(m.group(2)) + 1))
+  return tuple(sorted(runs))
+
+
+def unstack_scanned_blocks(params: Mapping[str, Any]) -> Dict[str, Any]:
+  """Scanned layout -> per-block layout, for one module's params (inverse of stack)."""
+  out = dict(params)
+  for start, stop in scanned_runs(params):
+    name = scanned_run_name(start, stop)
+    tree = out.pop(name)
+    n = stop - start
+    flat, structure = jax.tree_util.tree_flatten_with_path(tree, is_leaf=_is_box)
+    split = [_unstack_leaf(leaf, n, f"{name}{jax.tree_util.keystr(p)}") for p, leaf in flat]
+    for j in range(n):
+      block = f"blocks_{start + j}"
+      if block in out:
+        raise ValueError(f"unstack_scanned_blocks: '{block}' exists besides '{name}'")
+      out[block] = jax.tree.unflatten(structure, [s[j] for s in split])
+  return out
+
+
 def interpolate_pos_embed(pos_embed: Array, grid_hw: Tuple[int, int],
                           offset: float = INTERPOLATE_OFFSET) -> Array:
   """DINOv2's `interpolate_pos_encoding` for a patch grid of (h, w).
@@ -218,6 +407,8 @@ class VisionTransformer(nn.Module):
     patch_size: 14.
     pos_grid: side M of the learned position grid (37 for img_size 518).
     interpolate_offset: 0.1 as DINOv2.
+    scan_blocks: run the blocks as one `nn.scan` (params `blocks_scan_0_{depth-1}`, stacked
+      on a leading "layers" axis) instead of `blocks_{i}`; same outputs, faster compile.
   """
   embed_dim: int = 768
   depth: int = 12
@@ -230,6 +421,7 @@ class VisionTransformer(nn.Module):
   attention_impl: Optional[str] = None
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
+  scan_blocks: bool = False
 
   @nn.compact
   def __call__(self, images: Array, indices: Sequence[int],
@@ -279,10 +471,12 @@ class VisionTransformer(nn.Module):
 
     final_norm = layer_norm("norm", **kw)
     outputs = []
-    for i in range(self.depth):
-      x = Block(c, self.num_heads, self.mlp_ratio, layerscale_init=self.layerscale_init,
-                attention_impl=self.attention_impl, name=f"blocks_{i}", **kw)(x)
-      aux[f"block_output_{i:02d}"] = x
+    make_block = lambda name: Block(c, self.num_heads, self.mlp_ratio,
+                                    layerscale_init=self.layerscale_init,
+                                    attention_impl=self.attention_impl, name=name, **kw)
+    x, block_outputs = run_blocks(make_block, 0, self.depth, x, self.scan_blocks)
+    for i, out in enumerate(block_outputs):
+      aux[f"block_output_{i:02d}"] = out
     for i in indices:
       out = aux[f"block_output_{i:02d}"]
       if norm:
@@ -322,6 +516,7 @@ class MonoEncoder(nn.Module):
   Attributes:
     embed_dim, depth, num_heads, mlp_ratio: ViT size (VIT_CONFIGS).
     layer_indices: returned layers, MVSAnywhere's (0, 2, 4, 5, 8, 11) for S and B.
+    scan_blocks: VisionTransformer.scan_blocks.
   Params: `vit` (a VisionTransformer).
   """
   embed_dim: int = 768
@@ -332,6 +527,7 @@ class MonoEncoder(nn.Module):
   attention_impl: Optional[str] = None
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
+  scan_blocks: bool = False
 
   @nn.compact
   def __call__(self, images: Array) -> Tuple[List[Tuple[Array, Array]], Dict[str, Array]]:
@@ -350,7 +546,8 @@ class MonoEncoder(nn.Module):
     x = layers.resize_bilinear_by_scale(images, 14.0 / 16.0)
     vit = VisionTransformer(self.embed_dim, self.depth, self.num_heads, self.mlp_ratio,
                             attention_impl=self.attention_impl, dtype=self.dtype,
-                            param_dtype=self.param_dtype, name="vit")
+                            param_dtype=self.param_dtype, scan_blocks=self.scan_blocks,
+                            name="vit")
     feats, aux = vit(x, self.layer_indices, norm=True)
     aux["resized_image"] = x
     return feats, aux

@@ -215,15 +215,18 @@ def test_bad_inputs_raise():
 
 
 @pytest.mark.slow
-def test_mvsanywhere_weights_load_and_match_reference_at_init():
+@pytest.mark.parametrize("scan", [False, True], ids=["unrolled", "scan"])
+def test_mvsanywhere_weights_load_and_match_reference_at_init(scan):
   """MVSAnywhere's CV ViT + fuser weights (the vectors' `cost_volume_net.*`) load into the
   12-block combiner unchanged; with the new branches at their zero init it reproduces the
-  PyTorch CV encoder outputs, here with prompts present and the batch taken as one clip."""
+  PyTorch CV encoder outputs, here with prompts present and the batch taken as one clip.
+  With `scan` the blocks run as one nn.scan per run between fuse points, the converted
+  per-block weights stacked into the template's layout."""
   vf = common.load_vector_file(DATA / "full_model_public.safetensors")
   v = vf.metadata["config"]["vit"]
   blocks = tuple(vf.metadata["config"]["cv_encoder_layers"])
   model = tcc.TripleCuesCombiner(v["embed_dim"], v["depth"], v["num_heads"], v["mlp_ratio"],
-                                 fuse_blocks=blocks, output_blocks=blocks)
+                                 fuse_blocks=blocks, output_blocks=blocks, scan_blocks=scan)
   converted, _ = vit_dpt.convert_cv_encoder(vf.params)
   ref = vf.intermediates
   tokens = ref["pass0/cv_patch_embed_tokens"]
@@ -239,7 +242,8 @@ def test_mvsanywhere_weights_load_and_match_reference_at_init():
   template = jax.eval_shape(
       lambda k: model.init(k, tokens, grid, mono, metric, valid, num_frames=bt),
       jax.random.key(0))["params"]
-  params = dict(converted["vit"])
+  params = vit_dpt.apply_block_layout(converted["vit"], vit_dpt.block_layout(template))
+  assert any(k.startswith("blocks_scan_") for k in params) == scan
   for name, sub in nn.meta.unbox(template).items():
     if name.startswith(NEW_BRANCHES):
       params[name] = {

@@ -1,7 +1,8 @@
 """Cost-volume patchifier + CV ViT with mono fusers vs the full-model reference vectors.
 
 Feeds the stored `intermediates/pass{0,1}/cost_volume` and `mono_feats` and compares the
-patchifier tokens, block-0 input, fuser outputs and CV block outputs; then runs the DPT head on
+patchifier tokens, block-0 input, fuser outputs and CV block outputs, with the CV ViT's blocks
+unrolled and under `nn.scan` (one scan per run between fuse points); then runs the DPT head on
 the JAX CV outputs and compares the raw decoder logits. Sizes come from the file.
 """
 import pathlib
@@ -32,15 +33,18 @@ def _mono_feats(vf):
           for i in vf.metadata["config"]["mono_intermediate_layers"]]
 
 
-@pytest.fixture(scope="module", params=FULL_FILES, ids=lambda p: p.stem)
+@pytest.fixture(scope="module", params=[(f, s) for f in FULL_FILES for s in (False, True)],
+                ids=lambda p: f"{p[0].stem}-{'scan' if p[1] else 'unrolled'}")
 def cv(request):
-  vf = common.load_vector_file(request.param)
+  path, scan = request.param
+  vf = common.load_vector_file(path)
   config = vf.metadata["config"]
   v, pe = config["vit"], config["cv_patch_embed"]
   assert tuple(config["cv_encoder_layers"]) == CV_BLOCKS
   model = cv_encoder.CostVolumeEncoder(
       v["embed_dim"], v["depth"], v["num_heads"], v["mlp_ratio"], tuple(pe["num_ch_outs"]),
-      tuple(pe["num_ch_proj"]), fuse_blocks=CV_BLOCKS, output_blocks=CV_BLOCKS)
+      tuple(pe["num_ch_proj"]), fuse_blocks=CV_BLOCKS, output_blocks=CV_BLOCKS,
+      scan_blocks=scan)
   mono = _mono_feats(vf)
   volume0 = _nhwc(vf.intermediates["pass0/cost_volume"])
   template = jax.eval_shape(model.init, jax.random.key(0), volume0, mono)
@@ -49,7 +53,18 @@ def cv(request):
   runs = {}
   for pas in ("pass0", "pass1"):
     runs[pas] = fn(params, _nhwc(vf.intermediates[f"{pas}/cost_volume"]), mono)
-  return types.SimpleNamespace(vf=vf, params=params, report=report, runs=runs, mono=mono)
+  return types.SimpleNamespace(vf=vf, params=params, report=report, runs=runs, mono=mono,
+                               scan=scan)
+
+
+def test_cv_params_are_in_the_template_layout(cv):
+  depth = cv.vf.metadata["config"]["vit"]["depth"]
+  blocks = {k for k in cv.params["vit"] if k.startswith("blocks_")}
+  if cv.scan:
+    runs = zip((0,) + CV_BLOCKS, CV_BLOCKS + (depth,))
+    assert blocks == {f"blocks_scan_{a}_{b - 1}" for a, b in runs}
+  else:
+    assert blocks == {f"blocks_{i}" for i in range(depth)}
 
 
 @pytest.mark.parametrize("pas", ["pass0", "pass1"])
@@ -89,6 +104,8 @@ def test_cv_converter_report(cv):
 
 
 def test_dpt_head_on_cv_outputs_matches_decoder_raw(cv):
+  if cv.scan:
+    pytest.skip("the head does not depend on the block layout (runs on the unrolled CV ViT)")
   config = cv.vf.metadata["config"]
   head = dpt.DPTHead(config["dpt"]["features"], tuple(config["dpt"]["out_channels"]))
   h, w = cv.vf.inputs["cur_image"].shape[2:]
@@ -113,7 +130,7 @@ def test_mvsanywhere_converter_one_pass(cv):
   assert report.unused == []
   assert set(params) == {"mono_encoder", "cv_encoder", "depth_decoder"}
   got = common.flatten_tree(params["cv_encoder"])
-  want = common.flatten_tree(cv.params)
+  want = common.flatten_tree(vit_dpt.from_scanned_layout(cv.params))
   assert set(got) == set(want)
   for k in want:
     np.testing.assert_array_equal(got[k], want[k])

@@ -1,7 +1,9 @@
 """DINOv2 ViT / MonoEncoder parity with the MVSAnywhere reference vectors, converter, Block.
 
 Sizes (image, patch grid, widths, layer list) are read from each vector file, so the hidden
-variants (`*_hidden.safetensors`, other sizes) run through the same tests when present.
+variants (`*_hidden.safetensors`, other sizes) run through the same tests when present. The
+parity tests run with the blocks unrolled (`blocks_{i}`) and under `nn.scan` (`scan`: params
+stacked as `blocks_scan_0_{depth-1}`, converted into that layout from the template).
 """
 import pathlib
 import types
@@ -26,22 +28,39 @@ def _nhwc(a):
   return np.transpose(a, (0, 2, 3, 1))
 
 
-def _mono_encoder(config):
+def _mono_encoder(config, scan_blocks=False):
   v = config["vit"]
   return vit.MonoEncoder(v["embed_dim"], v["depth"], v["num_heads"], v["mlp_ratio"],
-                         tuple(config["mono_intermediate_layers"]))
+                         tuple(config["mono_intermediate_layers"]), scan_blocks=scan_blocks)
 
 
-@pytest.fixture(scope="module", params=DINO_FILES, ids=lambda p: p.stem)
+SCAN = [False, True]
+SCAN_IDS = lambda s: "scan" if s else "unrolled"
+
+
+@pytest.fixture(scope="module", params=[(f, s) for f in DINO_FILES for s in SCAN],
+                ids=lambda p: f"{p[0].stem}-{SCAN_IDS(p[1])}")
 def dino(request):
-  vf = common.load_vector_file(request.param)
-  model = _mono_encoder(vf.metadata["config"])
+  path, scan = request.param
+  vf = common.load_vector_file(path)
+  model = _mono_encoder(vf.metadata["config"], scan)
   images = _nhwc(vf.inputs["image"])
   template = jax.eval_shape(model.init, jax.random.key(0), images)
   params, report = vit_dpt.convert_mono_encoder(vf.params, template=template)
   feats, aux = jax.jit(lambda p, x: model.apply({"params": p}, x))(params, images)
   return types.SimpleNamespace(vf=vf, model=model, params=params, report=report, feats=feats,
-                               aux=aux, template=template)
+                               aux=aux, template=template, scan=scan)
+
+
+def test_params_are_in_the_template_layout(dino):
+  depth = dino.vf.metadata["config"]["vit"]["depth"]
+  blocks = {k for k in dino.params["vit"] if k.startswith("blocks_")}
+  if dino.scan:
+    assert blocks == {f"blocks_scan_0_{depth - 1}"}
+    qkv = dino.params["vit"][f"blocks_scan_0_{depth - 1}"]["attn"]["qkv"]["kernel"]
+    assert qkv.shape[0] == depth
+  else:
+    assert blocks == {f"blocks_{i}" for i in range(depth)}
 
 
 def test_dinov2_outputs_match_reference(dino):
@@ -87,7 +106,7 @@ def test_converter_detects_prefixes(dino, new_prefix):
   sd = {new_prefix + k[len("model."):]: v for k, v in dino.vf.params.items()}
   params, report = vit_dpt.convert_dinov2(sd)
   assert report.unused == []
-  ref = common.flatten_tree(dino.params["vit"])
+  ref = common.flatten_tree(vit_dpt.from_scanned_layout(dino.params["vit"]))
   got = common.flatten_tree(params)
   assert set(got) == set(ref)
   for k in ref:
@@ -176,11 +195,12 @@ def test_attention_rows_without_keys_are_zero():
 # --------------------------------------------------------------------------------------------
 
 
+@pytest.mark.parametrize("scan", SCAN, ids=SCAN_IDS)
 @pytest.mark.parametrize("path", FULL_FILES, ids=lambda p: p.stem)
-def test_mono_encoder_in_full_model(path):
+def test_mono_encoder_in_full_model(path, scan):
   vf = common.load_vector_file(path)
   config = vf.metadata["config"]
-  model = _mono_encoder(config)
+  model = _mono_encoder(config, scan)
   images = _nhwc(vf.inputs["cur_image"])
   template = jax.eval_shape(model.init, jax.random.key(0), images)
   sd = {k: v for k, v in vf.params.items() if k.startswith("encoder.")}

@@ -1,0 +1,180 @@
+"""Converts public PyTorch weights into a DriveMVS Orbax checkpoint that `config.init_from` loads.
+
+    python -m drivemvs_jax.convert --kind mvsanywhere --input mvsanywhere_hero.ckpt \
+        --config configs/mvsanywhere.py --out weights/mvsa
+    python -m drivemvs_jax.convert --kind depth_anything_v2 --input depth_anything_v2_vitb.pth \
+        --config configs/full.py --out weights/dav2_b
+
+Kinds (see `convert/mvsanywhere.py`):
+* `mvsanywhere`: a whole MVSAnywhere DepthModel; DriveMVS's own branches keep their
+  (zero-initialised output projection) initial values.
+* `depth_anything_v2`: `pretrained.*` -> mono encoder, `depth_head.*` -> decoder.
+* `dinov2`: a DINOv2 hub checkpoint -> mono encoder and the combiner's blocks (`--targets`).
+* `resnet18`: an (anti-aliased) ResNet-18 -> matching encoder stem and layer1.
+Everything the file does not provide keeps the values of a fresh initialisation of the model
+(seed `--seed`). The model comes from `--config` (a `configs/*.py` whose `get_config()` has a
+`model` field; `FILE:arg` passes `arg`) or from `--variant`.
+
+Output: `OUT/` is an `ocp.StandardCheckpointer` checkpoint of `{"params", "batch_stats"}`
+(`config.init_from = OUT` loads its params; batch_stats hold the matching encoder's BatchNorm
+statistics) plus `OUT/conversion_report.txt`. OUT must not exist yet (nothing is overwritten).
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import pathlib
+import re
+import sys
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import jax
+import ml_collections
+import numpy as np
+from flax.core import meta as flax_meta
+
+from drivemvs_jax.convert import common
+from drivemvs_jax.convert import mvsanywhere as convert_mvsa
+from drivemvs_jax.models import drivemvs
+from drivemvs_jax.models import variants
+
+KINDS = ("mvsanywhere", "depth_anything_v2", "dinov2", "resnet18")
+REPORT_FILE = "conversion_report.txt"
+
+
+def load_model_config(config: str | None, variant: str | None) -> ml_collections.ConfigDict:
+  """The model config from a `configs/*.py` file (`PATH[:arg]`) or a variant name."""
+  if config:
+    path, _, arg = config.partition(":")
+    path = pathlib.Path(path)
+    if not path.is_file():
+      raise FileNotFoundError(f"--config: {path} does not exist")
+    spec = importlib.util.spec_from_file_location(f"_drivemvs_config_{path.stem}", path)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    if not hasattr(module, "get_config"):
+      raise ValueError(f"--config: {path} has no get_config()")
+    full = module.get_config(arg) if arg else module.get_config()
+    if "model" not in full:
+      raise ValueError(f"--config: {path}: get_config() has no 'model' field")
+    return full.model
+  return variants.model_config(variant or "full")
+
+
+def template_variables(model_config: ml_collections.ConfigDict, seed: int = 0,
+                       real: Sequence[str] = (".*",)) -> dict[str, Any]:
+  """DriveMVS variables: shapes everywhere, real initial values where a regex in `real` matches.
+
+  Parameter shapes do not depend on the input size, so the model is initialised on a small
+  example batch; only the leaves matching `real` are computed (XLA drops the rest of the
+  initialisation), the others are `jax.ShapeDtypeStruct`s to be filled by a conversion.
+  """
+  model = drivemvs.build_model(model_config)
+  batch = drivemvs.example_batch(model_config)
+  rngs = lambda key: {"params": key, "dropout": key}
+  template = flax_meta.unbox(jax.eval_shape(lambda: model.init(rngs(jax.random.key(0)),
+                                                                 batch)))
+  patterns = [re.compile(p) for p in real]
+  if not patterns:
+    return template
+  flat = common.flatten_tree(template)
+  wanted = ["/".join(k) for k in flat if any(p.fullmatch("/".join(k)) for p in patterns)]
+
+  def init(key):
+    values = common.flatten_tree(flax_meta.unbox(model.init(rngs(key), batch)))
+    return {name: values[tuple(name.split("/"))] for name in wanted}
+
+  for name, value in jax.jit(init)(jax.random.key(seed)).items():
+    flat[tuple(name.split("/"))] = np.asarray(value)
+  return common.unflatten_tree(flat)
+
+
+def convert_state_dict(kind: str, state_dict: Mapping[str, np.ndarray],
+                       model_config: ml_collections.ConfigDict, *, seed: int = 0,
+                       dinov2_targets: Sequence[str] = ("mono_encoder", "combiner")
+                       ) -> tuple[dict[str, Any], convert_mvsa.ModelConversionReport]:
+  """(DriveMVS variables {params, batch_stats} as numpy, report) for one checkpoint."""
+  if kind == "mvsanywhere":
+    template = template_variables(model_config, seed, real=convert_mvsa.NEW_BRANCHES)
+    variables, report = convert_mvsa.convert_mvsanywhere_checkpoint(state_dict,
+                                                                     template=template)
+  else:
+    template = template_variables(model_config, seed)
+    if kind == "depth_anything_v2":
+      variables, report = convert_mvsa.convert_depth_anything_v2(state_dict, template=template)
+    elif kind == "dinov2":
+      variables, report = convert_mvsa.convert_dinov2(state_dict, template=template,
+                                                      targets=tuple(dinov2_targets))
+    elif kind == "resnet18":
+      variables, report = convert_mvsa.convert_resnet18(state_dict, template=template)
+    else:
+      raise ValueError(f"--kind must be one of {KINDS}, found {kind!r}")
+  variables = {k: jax.tree.map(np.asarray, variables.get(k, {}))
+               for k in ("params", "batch_stats")}
+  return variables, report
+
+
+def save_variables(out_dir: str | pathlib.Path, variables: Mapping[str, Any],
+                   report: Any = None) -> pathlib.Path:
+  """Writes `{"params", "batch_stats"}` with `ocp.StandardCheckpointer` into `out_dir`."""
+  import orbax.checkpoint as ocp  # pylint: disable=g-import-not-at-top
+  out = pathlib.Path(out_dir).absolute()
+  if out.exists():
+    raise FileExistsError(f"--out: {out} exists; choose a new directory (nothing is "
+                          "overwritten)")
+  tree = {k: dict(variables.get(k, {})) for k in ("params", "batch_stats")}
+  with ocp.StandardCheckpointer() as ckptr:
+    ckptr.save(out, tree)
+    ckptr.wait_until_finished()
+  if report is not None:
+    (out / REPORT_FILE).write_text(_report_text(report) + "\n")
+  return out
+
+
+def load_variables(out_dir: str | pathlib.Path) -> dict[str, Any]:
+  """Reads a checkpoint written by `save_variables` back as numpy arrays."""
+  import orbax.checkpoint as ocp  # pylint: disable=g-import-not-at-top
+  with ocp.StandardCheckpointer() as ckptr:
+    tree = ckptr.restore(pathlib.Path(out_dir).absolute())
+  return jax.tree.map(np.asarray, dict(tree))
+
+
+def _report_text(report: Any) -> str:
+  lines = [str(report)]
+  for field in ("unused", "new", "kept"):
+    names = getattr(report, field, [])
+    if names:
+      lines.append(f"{field}:")
+      lines.extend(f"  {n}" for n in names)
+  return "\n".join(lines)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  parser = argparse.ArgumentParser(prog="python -m drivemvs_jax.convert",
+                                   description=__doc__.split("\n\n")[0])
+  parser.add_argument("--kind", required=True, choices=KINDS)
+  parser.add_argument("--input", required=True, help=".safetensors/.npz/.pth/.ckpt weights")
+  parser.add_argument("--config", default=None, help="configs/*.py[:arg] with get_config()")
+  parser.add_argument("--variant", default=None,
+                      help=f"model variant without --config: {variants.VARIANTS} (default: "
+                           "'mvsanywhere' for --kind mvsanywhere, else 'full')")
+  parser.add_argument("--targets", default="mono_encoder,combiner",
+                      help="--kind dinov2: comma-separated targets")
+  parser.add_argument("--seed", type=int, default=0, help="init seed of what is not converted")
+  parser.add_argument("--out", required=True, help="new output directory")
+  args = parser.parse_args(argv)
+  variant = args.variant or ("mvsanywhere" if args.kind == "mvsanywhere" else "full")
+  model_config = load_model_config(args.config, variant)
+  state_dict = common.load_state_dict(args.input)
+  variables, report = convert_state_dict(args.kind, state_dict, model_config, seed=args.seed,
+                                         dinov2_targets=args.targets.split(","))
+  out = save_variables(args.out, variables, report)
+  print(report)
+  print(f"wrote {out} (params + batch_stats); use it as config.init_from")
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

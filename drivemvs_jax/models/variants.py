@@ -1,0 +1,100 @@
+"""Model configurations of the variants (DESIGN.md §4.8).
+
+* `full`: the paper: ViT-B mono encoder and combiner, 64 planes, PACV, TCC, STD.
+* `mvsanywhere`: MVSAnywhere exactly (real ViT-B sizes): no PACV, no prompt encoder, the TCC
+  reduced to MVSAnywhere's CV ViT with fusers, no temporal layers.
+* `vectors`: MVSAnywhere at the reduced widths of the reference test vectors
+  (`tests/data/*_public.safetensors`: ViT width 40, 4 heads, DPT 16 / [16, 24, 32, 48], 32
+  planes).
+* `vectors_drivemvs`: DriveMVS (`full`'s switches: PACV, prompt encoder, TCC refinements,
+  temporal layers with the motion module) at the widths of `vectors`: initialised from the
+  MVSAnywhere vector weights with the new branches at their zero init, it must reproduce the
+  vectors (`python -m drivemvs_jax.tools.parity FILE --as drivemvs`).
+* `tiny`: DriveMVS at CPU size (narrow 12-layer ViT, 32 planes) for CI training and the demo.
+* `test`: `tiny` with 6-block ViTs (mono layers 0..5, fusion/outputs after blocks 2..5) and 16
+  planes: the same code paths at a fraction of the compile time, for unit tests.
+
+`model_config(variant, **overrides)` returns an ml_collections ConfigDict; `configs/*.py` embed
+it as `config.model`, and ablations flip single switches (`cost_volume.pacv`,
+`combiner.metric`, `combiner.mono_refine`, `prompt_encoder.enabled`, `decoder.temporal`,
+`decoder.motion`).
+"""
+
+from __future__ import annotations
+
+import ml_collections
+
+VARIANTS = ("full", "mvsanywhere", "vectors", "vectors_drivemvs", "tiny", "test")
+
+
+def _base(embed_dim: int, heads: int, planes: int, dpt_features: int,
+          dpt_out: tuple[int, int, int, int], patch_outs: tuple[int, int],
+          patch_proj: tuple[int, int]) -> ml_collections.ConfigDict:
+  c = ml_collections.ConfigDict()
+  c.dtype = "float32"               # compute dtype ('bfloat16' on GPU/TPU); params stay f32
+  # Mono ViT / combiner blocks under nn.scan (params `blocks_scan_{a}_{b}`, stacked on a
+  # leading "layers" axis; convert/vit_dpt.py::to_model_layout): same outputs, faster compile.
+  c.scan_blocks = False
+  c.num_planes = planes
+  c.matching = ml_collections.ConfigDict(dict(feature_dim=16, stem_dim=64, head_dim=128))
+  c.cost_volume = ml_collections.ConfigDict(dict(
+      pacv=True, plane_chunk=8, abs_hidden=(16, 16), remat=True))
+  c.mono = ml_collections.ConfigDict(dict(
+      embed_dim=embed_dim, depth=12, num_heads=heads, mlp_ratio=4.0,
+      layers=(0, 2, 4, 5, 8, 11)))
+  c.patch_embed = ml_collections.ConfigDict(dict(num_ch_outs=patch_outs,
+                                                 num_ch_proj=patch_proj))
+  c.combiner = ml_collections.ConfigDict(dict(
+      embed_dim=embed_dim, depth=12, num_heads=heads, mlp_ratio=4.0,
+      fuse_blocks=(2, 5, 8, 11), output_blocks=(2, 5, 8, 11),
+      mono_refine=True, metric=True, spatial_radius=4, temporal_radius=1))
+  c.prompt_encoder = ml_collections.ConfigDict(dict(enabled=True,
+                                                    stage_channels=(32, 64, 128, 256)))
+  c.decoder = ml_collections.ConfigDict(dict(
+      features=dpt_features, out_channels=dpt_out, prediction_scale=1.0, sky_heads=True,
+      temporal=True, motion=True, temporal_heads=8))
+  c.modality_dropout = ml_collections.ConfigDict(dict(metric=0.5, mono=0.5))
+  return c
+
+
+def _mvsanywhere_switches(c: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  c.cost_volume.pacv = False
+  c.combiner.mono_refine = False
+  c.combiner.metric = False
+  c.prompt_encoder.enabled = False
+  c.decoder.temporal = False
+  c.decoder.motion = False
+  c.modality_dropout.metric = 0.0
+  c.modality_dropout.mono = 0.0
+  return c
+
+
+def model_config(variant: str = "full", **overrides) -> ml_collections.ConfigDict:
+  """The model config of a variant; keyword overrides replace top-level fields."""
+  if variant == "full":
+    c = _base(768, 12, 64, 128, (96, 192, 384, 768), (128, 256), (96, 192))
+  elif variant == "mvsanywhere":
+    c = _mvsanywhere_switches(_base(768, 12, 64, 128, (96, 192, 384, 768), (128, 256),
+                                    (96, 192)))
+  elif variant == "vectors":
+    c = _mvsanywhere_switches(_base(40, 4, 32, 16, (16, 24, 32, 48), (24, 32), (16, 24)))
+  elif variant == "vectors_drivemvs":
+    c = _base(40, 4, 32, 16, (16, 24, 32, 48), (24, 32), (16, 24))
+  elif variant == "tiny":
+    c = _base(96, 4, 32, 32, (32, 48, 64, 96), (32, 48), (24, 32))
+    c.prompt_encoder.stage_channels = (16, 32, 48, 64)
+    c.combiner.spatial_radius = 2
+  elif variant == "test":
+    c = _base(32, 2, 16, 16, (16, 24, 32, 32), (16, 24), (16, 16))
+    c.prompt_encoder.stage_channels = (8, 16, 16, 32)
+    c.mono.depth = 6
+    c.mono.layers = (0, 1, 2, 3, 4, 5)
+    c.combiner.depth = 6
+    c.combiner.fuse_blocks = (2, 3, 4, 5)
+    c.combiner.output_blocks = (2, 3, 4, 5)
+    c.combiner.spatial_radius = 2
+    c.decoder.temporal_heads = 4
+  else:
+    raise ValueError(f"unknown model variant {variant!r}; expected one of {VARIANTS}")
+  c.update(overrides)
+  return c
