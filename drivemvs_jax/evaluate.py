@@ -32,6 +32,8 @@ Suites (`--suite` names)
   occlusion[:BASE]     sweep: the lowest `ratio` of the (already downsampled) beams removed,
                        `eval.occlusion_sweep` = 0, 0.25, 0.5, 0.75 (paper Fig. 5b)
   blind[:BASE]         the reference view's prompt removed, prompts on sources only
+  noprompt[:BASE]      every prompt removed but the depth range kept (it still comes from the
+                       prompts): isolates how much the network itself uses the LiDAR
 BASE is any of the non-sweep suites (default `eval.sweep_base` = 'synthetic').
 
 Expected data for the real benchmarks
@@ -108,7 +110,9 @@ _log = logging.getLogger(__name__)
 BENCHMARK_SUITES = ("synthetic", "synthetic_day", "synthetic_dark", "synthetic_rain",
                     "synthetic_static", "clips", "kitti", "ddad", "waymo")
 SWEEP_SUITES = ("beams", "occlusion")
-SUITES = BENCHMARK_SUITES + SWEEP_SUITES + ("blind",)
+# Suites that modify the batches of a benchmark suite (`NAME[:BASE]`).
+PROMPT_SUITES = ("blind", "noprompt")
+SUITES = BENCHMARK_SUITES + SWEEP_SUITES + PROMPT_SUITES
 
 Arrays = Mapping[str, np.ndarray]
 
@@ -517,15 +521,22 @@ def blind_reference(arrays: Arrays, data_config) -> dict[str, np.ndarray]:
   return recompute_depth_range(out, data_config)
 
 
+def no_prompts(arrays: Arrays) -> dict[str, np.ndarray]:
+  """The batch with every view's prompt removed; the depth range is left as it was."""
+  out = dict(arrays)
+  out["prompt"] = np.zeros_like(np.asarray(arrays["prompt"]))
+  return out
+
+
 def _split_suite(name: str, ecfg) -> tuple[str, str]:
   kind, _, base = name.partition(":")
-  if kind in SWEEP_SUITES + ("blind",):
+  if kind in SWEEP_SUITES + PROMPT_SUITES:
     base = base or ecfg.sweep_base
     if base not in BENCHMARK_SUITES:
       raise ValueError(f"suite {name!r}: base {base!r} must be one of {BENCHMARK_SUITES}")
     return kind, base
   if base:
-    raise ValueError(f"suite {name!r}: only {SWEEP_SUITES + ('blind',)} take ':BASE'")
+    raise ValueError(f"suite {name!r}: only {SWEEP_SUITES + PROMPT_SUITES} take ':BASE'")
   return kind, ""
 
 
@@ -540,6 +551,8 @@ def suite_settings(name: str, config: ml_collections.ConfigDict) -> list[Setting
   if kind == "blind":
     data = _data_config(config, src)
     return [Setting(name, "", data, lambda a, d=data: blind_reference(a, d))]
+  if kind == "noprompt":
+    return [Setting(name, "", _data_config(config, src), no_prompts)]
   settings = []
   if kind == "beams":
     for beams in ecfg.beams_sweep:
@@ -872,7 +885,7 @@ def main(config: ml_collections.ConfigDict | None, out: str, workdirs: Sequence[
 
 __all__ = [
     "BENCHMARK_SUITES", "DegradedLidarSequence", "ModelPredictor", "Predictor", "SUITES",
-    "SWEEP_SUITES", "Setting", "blind_reference", "build_model_predictor", "build_predictors",
+    "SWEEP_SUITES", "Setting", "blind_reference", "no_prompts", "build_model_predictor", "build_predictors",
     "comparison_table", "default_eval_config", "eval_config", "evaluate_setting",
     "load_config_file", "load_variables", "main", "make_eval_step", "recompute_depth_range",
     "run_evaluation", "suite_settings", "with_defaults",

@@ -509,7 +509,9 @@ def default_loss_config() -> ml_collections.ConfigDict:
   cfg.grad_num_scales = 4
   cfg.temporal_variant = "default"  # "default" (VDA code) or "paper"
   cfg.temporal_threshold = 0.05  # relative (default) or absolute in temporal_space units (paper)
-  cfg.temporal_space = "depth"  # "depth" (metres), "log_depth" or "inverse_depth"
+  # Log depth by default: the same space as the depth loss, so near and far frame-to-frame
+  # changes weigh alike (in metres the far field would dominate); the paper does not say.
+  cfg.temporal_space = "log_depth"  # "log_depth", "depth" (metres) or "inverse_depth"
   return cfg
 
 

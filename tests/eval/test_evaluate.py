@@ -194,6 +194,16 @@ def test_blind_removes_only_the_reference_prompt_and_rederives_the_range(config)
                                np.clip([0.5 * q02, 2.0 * q98], 0.5, 250.0), rtol=1e-6)
 
 
+def test_noprompt_removes_every_prompt_and_keeps_the_range(config):
+  setting = evaluate.suite_settings("noprompt", config)[0]
+  batch = pipeline.make_dataset(setting.data_config, "eval", seed=0)[0]
+  arrays, _ = pipeline.split_batch(batch)
+  out = setting.postprocess(dict(arrays))
+  assert np.any(arrays["prompt"] > 0) and not np.any(out["prompt"])
+  np.testing.assert_array_equal(out["depth_range"], arrays["depth_range"])
+  np.testing.assert_array_equal(out["images"], arrays["images"])
+
+
 def test_degraded_lidar_removes_the_lowest_beams(clip):
   from drivemvs_jax.data.sources import clip as clip_source
   inner = clip_source.read_clips(str(clip))[0]

@@ -242,4 +242,6 @@ def test_full_config_memory_at_640x480_with_7_sources():
   print(f"full 640x480 V=8: temp {mem.temp_size_in_bytes / 2**20:.0f} MiB, arguments "
         f"{mem.argument_size_in_bytes / 2**20:.0f} MiB, peak {peak / 2**20:.0f} MiB vs "
         f"metadata {metadata_bytes / 2**20:.0f} MiB")
-  assert peak < metadata_bytes
+  # Parameters alone are ~1 GB at ViT-B, so the check is on what the forward allocates: its
+  # temporaries must stay well below the one tensor the chunked cost volume never builds.
+  assert mem.temp_size_in_bytes < metadata_bytes / 2
