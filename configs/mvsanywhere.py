@@ -1,0 +1,41 @@
+"""MVSAnywhere (Izquierdo et al., CVPR 2025) through the same code: the baseline DriveMVS extends.
+
+  python train.py --config configs/mvsanywhere.py:size=tiny --workdir runs/mvsa_tiny
+  python -m drivemvs_jax.tools.parity tests/data/full_model_public.safetensors
+
+No PACV, no prompt encoder, the combiner reduced to MVSAnywhere's CV ViT with mono fusers, no
+temporal layers; otherwise the DriveMVS recipe. Arguments: `size=full` (the real ViT-B sizes at
+640x480, what a converted `mvsanywhere_hero.ckpt` loads into), `size=tiny` (the tiny widths,
+for the same-budget comparison on the synthetic world), `size=vectors` (the reduced widths of
+the reference test vectors: ViT width 40, 4 heads, DPT 16/[16,24,32,48], 32 planes, 96x128),
+plus `steps=N`, `batch=B`.
+"""
+
+from drivemvs_jax.config_lib import base_config, parse_arg
+from drivemvs_jax.models import variants
+
+
+def get_config(arg=None):
+  args = parse_arg(arg, size="full", steps=0, batch=0)
+  if args.size == "full":
+    config = base_config(variant="mvsanywhere", image_hw=(480, 640), frames=1, sources=7,
+                         batch_size=args.batch or 6, num_steps=args.steps or 240_000)
+    config.data.sources.synthetic.image_hw = (480, 640)
+  elif args.size == "tiny":
+    config = base_config(variant="tiny", image_hw=(128, 160), frames=2, sources=2,
+                         batch_size=args.batch or 2, num_steps=args.steps or 2000)
+    config.model = variants._mvsanywhere_switches(config.model)  # pylint: disable=protected-access
+    config.data.sources.synthetic.image_hw = (128, 160)
+    config.train.checkpoint_every = 200
+  elif args.size == "vectors":
+    config = base_config(variant="vectors", image_hw=(96, 128), frames=1, sources=2,
+                         batch_size=args.batch or 2, num_steps=args.steps or 1000)
+    config.data.sources.synthetic.image_hw = (96, 128)
+  else:
+    raise ValueError(f"configs/mvsanywhere.py: size must be full, tiny or vectors, got "
+                     f"{args.size!r}")
+  if args.size == "full":
+    # MVSAnywhere's own test-time protocol: pose heuristic plus one refinement pass.
+    config.eval.depth_range = "mvsanywhere"
+    config.eval.num_refinement_steps = 1
+  return config

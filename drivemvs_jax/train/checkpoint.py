@@ -1,0 +1,373 @@
+"""Checkpoints: train state + Grain iterator state + config in one Orbax step directory.
+
+    W/config.json                      the run's config (written at start, read by tools)
+    W/checkpoints/<step>/state/        TrainState (StandardCheckpointHandler, sharded arrays)
+    W/checkpoints/<step>/data/         Grain iterator state (process_<i>-of-<n>.json)
+    W/checkpoints/<step>/config/       the config as JSON
+
+Saves are asynchronous where Orbax supports it; `Checkpointer.wait()` before reading and
+before exit. A save killed mid-write leaves a `<step>.orbax-checkpoint-tmp` directory that
+restores ignore (and the next manager deletes: `cleanup_tmp_directories=True`), so the previous
+step stays restorable.
+
+Where a run starts (`resolve_init`, in this order):
+  1. 'workdir'   the workdir's latest checkpoint (the run was interrupted: resume exactly);
+  2. 'resume'    `config.resume`: a checkpoint directory (its latest step) or one step dir;
+  3. 'init_from' `config.init_from`: parameters only (an Orbax checkpoint, or a flat
+                 `.npz` / `.safetensors` of '/'-joined paths such as converted public
+                 weights), skipping keys that match `config.init_dont_load`;
+  4. 'scratch'.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import pathlib
+import re
+from typing import Any, Mapping, Sequence
+
+import grain
+import jax
+import ml_collections
+import numpy as np
+import orbax.checkpoint as ocp
+
+from drivemvs_jax.train import optim
+
+PyTree = Any
+PathLike = str | os.PathLike
+CHECKPOINT_SUBDIR = "checkpoints"
+CONFIG_FILE = "config.json"
+
+_log = logging.getLogger(__name__)
+
+
+# ------------------------------------------------------------------------------------------
+# Config JSON
+# ------------------------------------------------------------------------------------------
+
+
+def config_to_dict(config: Any) -> dict[str, Any]:
+  """A JSON-able dict of an ml_collections config (tuples become lists)."""
+  if isinstance(config, (ml_collections.ConfigDict, ml_collections.FrozenConfigDict)):
+    config = config.to_dict()
+
+  def clean(x):
+    if isinstance(x, Mapping):
+      return {str(k): clean(v) for k, v in x.items()}
+    if isinstance(x, (list, tuple)):
+      return [clean(v) for v in x]
+    if isinstance(x, (np.integer, np.floating, np.bool_)):
+      return x.item()
+    if isinstance(x, (str, int, float, bool)) or x is None:
+      return x
+    return repr(x)
+
+  return clean(config)
+
+
+def write_config(workdir: PathLike, config: Any) -> pathlib.Path:
+  """Writes `W/config.json` (process 0 only) and returns its path."""
+  path = pathlib.Path(workdir) / CONFIG_FILE
+  if jax.process_index() == 0:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(config_to_dict(config), indent=2, sort_keys=True))
+    os.replace(tmp, path)
+  return path
+
+
+def read_config(workdir: PathLike) -> ml_collections.ConfigDict:
+  """`W/config.json` as a ConfigDict."""
+  path = pathlib.Path(workdir) / CONFIG_FILE
+  if not path.exists():
+    raise FileNotFoundError(f"{path}: no config.json in the workdir")
+  return ml_collections.ConfigDict(json.loads(path.read_text()))
+
+
+# ------------------------------------------------------------------------------------------
+# The manager
+# ------------------------------------------------------------------------------------------
+
+
+class Checkpointer:
+  """An Orbax CheckpointManager of (state, data iterator, config) items.
+
+  Args:
+    directory: the checkpoint root (`W/checkpoints`).
+    keep: keep the last `keep` steps (None = all).
+    save_every: `save()` writes only steps that are multiples of this (unless forced).
+    async_save: write in a background thread (call `wait()` before reading / exiting).
+  """
+
+  def __init__(self, directory: PathLike, *, keep: int | None = 3, save_every: int = 1,
+               async_save: bool = True):
+    self.directory = pathlib.Path(directory).absolute()
+    options = ocp.CheckpointManagerOptions(
+        max_to_keep=keep, save_interval_steps=max(int(save_every), 1), create=True,
+        enable_async_checkpointing=async_save, cleanup_tmp_directories=True)
+    self.manager = ocp.CheckpointManager(
+        self.directory, options=options,
+        item_handlers={"state": ocp.StandardCheckpointHandler(),
+                       "data": grain.checkpoint.CheckpointHandler(),
+                       "config": ocp.JsonCheckpointHandler()})
+
+  def latest_step(self) -> int | None:
+    return self.manager.latest_step()
+
+  def all_steps(self) -> list[int]:
+    return list(self.manager.all_steps())
+
+  def should_save(self, step: int) -> bool:
+    return self.manager.should_save(step)
+
+  def save(self, step: int, state: PyTree, data_iter: Any = None, config: Any = None, *,
+           force: bool = False) -> bool:
+    """Saves at `step` if the interval says so (or `force`); returns whether it saved."""
+    items = {"state": ocp.args.StandardSave(state)}
+    if data_iter is not None:
+      items["data"] = grain.checkpoint.CheckpointSave(data_iter)
+    if config is not None:
+      items["config"] = ocp.args.JsonSave(config_to_dict(config))
+    return self.manager.save(int(step), args=ocp.args.Composite(**items), force=force)
+
+  def restore(self, step: int | None, abstract_state: PyTree, data_iter: Any = None
+              ) -> tuple[PyTree, dict[str, Any] | None]:
+    """(state, config dict) of `step` (default latest) onto `abstract_state`'s shardings.
+
+    `abstract_state` holds `jax.ShapeDtypeStruct(shape, dtype, sharding=...)` leaves (any
+    mesh: Orbax reshards). `data_iter`, when given, is moved to the saved position in place.
+    """
+    self.wait()
+    if step is None:
+      step = self.latest_step()
+      if step is None:
+        raise FileNotFoundError(f"{self.directory}: no checkpoint to restore")
+    items = {"state": ocp.args.StandardRestore(abstract_state)}
+    saved = self.item_names(step)
+    if data_iter is not None:
+      if "data" not in saved:
+        raise FileNotFoundError(f"{self.directory}/{step}: no data iterator state saved "
+                                f"(items: {sorted(saved)})")
+      items["data"] = grain.checkpoint.CheckpointRestore(data_iter)
+    if "config" in saved:
+      items["config"] = ocp.args.JsonRestore()
+    out = self.manager.restore(int(step), args=ocp.args.Composite(**items))
+    return out["state"], (out["config"] if "config" in saved else None)
+
+  def item_names(self, step: int) -> set[str]:
+    step_dir = self.directory / str(step)
+    return {p.name for p in step_dir.iterdir() if p.is_dir()} if step_dir.exists() else set()
+
+  def wait(self):
+    self.manager.wait_until_finished()
+
+  def close(self):
+    self.manager.wait_until_finished()
+    self.manager.close()
+
+  def __enter__(self):
+    return self
+
+  def __exit__(self, *exc):
+    self.close()
+    return False
+
+
+# ------------------------------------------------------------------------------------------
+# Where a run starts
+# ------------------------------------------------------------------------------------------
+
+
+@dataclasses.dataclass(frozen=True)
+class InitSource:
+  """Where the train state comes from.
+
+  kind: 'workdir' | 'resume' | 'init_from' | 'scratch'.
+  directory: checkpoint root (workdir / resume) or the params file/dir (init_from).
+  step: the checkpoint step (workdir / resume), else None.
+  """
+  kind: str
+  directory: pathlib.Path | None = None
+  step: int | None = None
+
+
+def _is_step_dir(path: pathlib.Path) -> bool:
+  return path.is_dir() and path.name.isdigit() and (path / "state").is_dir()
+
+
+def _latest_committed_step(root: pathlib.Path) -> int | None:
+  if not root.is_dir():
+    return None
+  steps = [int(p.name) for p in root.iterdir() if _is_step_dir(p)]
+  return max(steps) if steps else None
+
+
+def checkpoint_location(path: PathLike) -> tuple[pathlib.Path, int]:
+  """(manager root, step) of a checkpoint root, a workdir, or one step directory."""
+  path = pathlib.Path(path).absolute()
+  if _is_step_dir(path):
+    return path.parent, int(path.name)
+  for root in (path, path / CHECKPOINT_SUBDIR):
+    step = _latest_committed_step(root)
+    if step is not None:
+      return root, step
+  raise FileNotFoundError(f"{path}: not a checkpoint (expected a step directory with state/, "
+                          f"a checkpoint root holding such steps, or a workdir with "
+                          f"{CHECKPOINT_SUBDIR}/)")
+
+
+def resolve_init(workdir: PathLike, config: Any) -> InitSource:
+  """The start of a run, by precedence: workdir checkpoint, `config.resume`,
+  `config.init_from`, scratch (see the module docstring)."""
+  root = pathlib.Path(workdir).absolute() / CHECKPOINT_SUBDIR
+  step = _latest_committed_step(root)
+  if step is not None:
+    return InitSource("workdir", root, step)
+  resume = str(config.get("resume", "") or "")
+  if resume:
+    r_root, r_step = checkpoint_location(resume)
+    return InitSource("resume", r_root, r_step)
+  init_from = str(config.get("init_from", "") or "")
+  if init_from:
+    path = pathlib.Path(init_from).absolute()
+    if not path.exists():
+      raise FileNotFoundError(f"config.init_from: {path} does not exist")
+    return InitSource("init_from", path, None)
+  return InitSource("scratch")
+
+
+# ------------------------------------------------------------------------------------------
+# Parameters from a file (init_from)
+# ------------------------------------------------------------------------------------------
+
+
+def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
+  out = {}
+  for k, v in tree.items():
+    key = f"{prefix}{k}"
+    if isinstance(v, Mapping):
+      out.update(_flatten(v, key + "/"))
+    else:
+      out[key] = v
+  return out
+
+
+def read_params_file(path: PathLike) -> dict[str, np.ndarray]:
+  """{'/'-joined param path: array} from `.npz`, `.safetensors` or an Orbax checkpoint.
+
+  Orbax: a step directory / checkpoint root / workdir (its `state.params`), or a directory
+  written by `ocp.StandardCheckpointer` holding a params tree. Flat files may use '/' or '.'
+  as separator; a leading 'params/' is dropped.
+  """
+  path = pathlib.Path(path)
+  if path.is_file():
+    if path.suffix == ".npz":
+      with np.load(path, allow_pickle=False) as z:
+        flat = {k: np.asarray(z[k]) for k in z.files}
+    elif path.suffix == ".safetensors":
+      from safetensors.numpy import load_file  # pylint: disable=g-import-not-at-top
+      flat = dict(load_file(str(path)))
+    else:
+      raise ValueError(f"config.init_from: {path}: unsupported file '{path.suffix}'; expected "
+                       ".npz, .safetensors or an Orbax checkpoint directory")
+    out = {}
+    for k, v in flat.items():
+      k = k.replace(".", "/") if "/" not in k else k
+      out[k[len("params/"):] if k.startswith("params/") else k] = v
+    return out
+  try:
+    root, step = checkpoint_location(path)
+    tree = _restore_numpy(root / str(step) / "state")
+  except FileNotFoundError:
+    tree = _restore_numpy(path.absolute())
+  params = tree.get("params", tree) if isinstance(tree, Mapping) else tree
+  return {k: np.asarray(v) for k, v in _flatten(params).items()}
+
+
+def _restore_numpy(directory: pathlib.Path) -> Any:
+  """A saved pytree as host numpy arrays (no devices or shardings involved, any topology)."""
+  ckptr = ocp.PyTreeCheckpointer()
+  meta = ckptr.metadata(directory)
+  tree = getattr(getattr(meta, "item_metadata", meta), "tree", None)
+  if tree is None:
+    tree = meta.tree
+  restore_args = jax.tree.map(lambda _: ocp.RestoreArgs(restore_type=np.ndarray), tree)
+  return ckptr.restore(directory, args=ocp.args.PyTreeRestore(restore_args=restore_args))
+
+
+@dataclasses.dataclass
+class LoadReport:
+  loaded: list[str]
+  skipped: list[str]      # matched an init_dont_load pattern
+  missing: list[str]      # in the model, not in the file (kept at init)
+  unused: list[str]       # in the file, not in the model
+
+  def summary(self) -> str:
+    return (f"loaded {len(self.loaded)}, skipped {len(self.skipped)} (init_dont_load), "
+            f"missing {len(self.missing)} (kept at init), unused {len(self.unused)}")
+
+
+def load_params(params: PyTree, path: PathLike, dont_load: Sequence[str] = ()
+                ) -> tuple[PyTree, LoadReport]:
+  """`params` with every leaf found in the file replaced (same shape and dtype required).
+
+  Leaves whose path matches a `dont_load` regex (`re.search`) keep their initial values, as
+  do leaves the file lacks. Shardings of the replaced leaves are those of `params`.
+  """
+  flat = read_params_file(path)
+  rxs = [re.compile(r) for r in dont_load]
+  report = LoadReport([], [], [], [])
+  seen = set()
+
+  def replace(p, x):
+    key = optim.path_str(p)
+    if any(rx.search(key) for rx in rxs):
+      report.skipped.append(key)
+      seen.add(key)
+      return x
+    if key not in flat:
+      report.missing.append(key)
+      return x
+    seen.add(key)
+    value = np.asarray(flat[key])
+    if tuple(value.shape) != tuple(x.shape):
+      raise ValueError(f"config.init_from {path}: '{key}' has shape {value.shape}, the model "
+                       f"expects {tuple(x.shape)}")
+    value = value.astype(x.dtype)
+    report.loaded.append(key)
+    sharding = getattr(x, "sharding", None)
+    return jax.device_put(value, sharding) if sharding is not None else value
+
+  new = jax.tree_util.tree_map_with_path(replace, params)
+  report.unused = sorted(set(flat) - seen)
+  return new, report
+
+
+def restore_variables(workdir: PathLike, step: int | None = None) -> dict[str, Any]:
+  """The model variables (`params`, `batch_stats`) of a training run, as host arrays.
+
+  For evaluation and prediction: restores the `state` item of `W/checkpoints/<step>` (default
+  the latest committed step) without a target, so no model or mesh is needed.
+  """
+  root = pathlib.Path(workdir) / CHECKPOINT_SUBDIR
+  if not root.is_dir():
+    raise FileNotFoundError(f"{root}: no checkpoints (expected a training run's workdir)")
+  checkpointer = Checkpointer(root, keep=None, async_save=False)
+  try:
+    if step is None:
+      step = checkpointer.latest_step()
+      if step is None:
+        raise FileNotFoundError(f"{root}: no committed checkpoint step")
+    out = checkpointer.manager.restore(
+        int(step), args=ocp.args.Composite(state=ocp.args.StandardRestore()))
+  finally:
+    checkpointer.close()
+  state = out["state"]
+  variables = {"params": state["params"]}
+  if state.get("batch_stats"):
+    variables["batch_stats"] = state["batch_stats"]
+  return variables

@@ -1,0 +1,351 @@
+"""Mesh, parameter/state shardings, global batches and the sharded jit (DESIGN §7).
+
+One mesh with axes ('data', 'fsdp', 'tensor'), all `AxisType.Auto` (GSPMD propagation; the
+jax default `Explicit` rejects FSDP-sharded dots at trace time). How a leaf is sharded:
+
+1. logical axis names, when the model boxed the parameter (`nn.with_logical_partitioning`,
+   names in `models/layers.py`), mapped to mesh axes by the config's rules;
+2. mesh axes are dropped from any dimension they do not divide (a 1-channel head stays whole);
+3. shape-based FSDP fallback: a leaf of at least `fsdp_min_size` values that does not use
+   'fsdp' yet gets it on its largest free dimension divisible by the fsdp size, so
+   unannotated parameters (and every model) shard too;
+4. optimiser-state leaves take the sharding of the parameter whose path is a suffix of
+   theirs and whose shape matches (AdamW mu/nu); everything else goes through 2-3.
+
+With the default mesh (fsdp = tensor = 1) every parameter is replicated and the batch is split
+over 'data': plain data parallelism.
+
+Batches: each process hands its local numpy batch to `shard_batch`, which builds global arrays
+with `jax.make_array_from_process_local_data`, the batch axis split over ('data', 'fsdp').
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import os
+from typing import Any, Callable, Mapping, Sequence
+
+import flax.linen as nn
+import jax
+import numpy as np
+from jax.sharding import AxisType, Mesh, NamedSharding, PartitionSpec as P
+
+from drivemvs_jax.train import optim
+
+PyTree = Any
+MESH_AXES = ("data", "fsdp", "tensor")
+BATCH_AXES = ("data", "fsdp")
+
+# Logical name -> mesh axes. With fsdp = tensor = 1 these are all no-ops (data parallel).
+DEFAULT_RULES = (
+    ("batch", ("data", "fsdp")),
+    ("embed", "fsdp"),
+    ("mlp", "tensor"),
+    ("heads", "tensor"),
+    ("qkv", "tensor"),
+    ("conv_in", None),
+    ("conv_out", "fsdp"),
+    ("layers", None),
+)
+DEFAULT_FSDP_MIN_SIZE = 1024
+
+_log = logging.getLogger(__name__)
+
+
+# ------------------------------------------------------------------------------------------
+# Distributed initialisation and mesh
+# ------------------------------------------------------------------------------------------
+
+
+def _env_int(name: str) -> int | None:
+  value = os.environ.get(name, "")
+  try:
+    return int(value) if value else None
+  except ValueError as e:
+    raise ValueError(f"environment variable {name}={value!r} is not an integer") from e
+
+
+def _distributed_is_initialized() -> bool:
+  fn = getattr(jax.distributed, "is_initialized", None)
+  if fn is not None:
+    return bool(fn())
+  from jax._src import distributed  # pylint: disable=g-import-not-at-top
+  return distributed.global_state.client is not None
+
+
+def initialize_distributed() -> tuple[int, int]:
+  """`jax.distributed.initialize` when the environment describes several processes.
+
+  Explicit: `JAX_COORDINATOR_ADDRESS` (host:port), `JAX_NUM_PROCESSES`, `JAX_PROCESS_ID`
+  (optionally `JAX_LOCAL_DEVICE_IDS`, comma-separated). Cluster auto-detection (SLURM, Open
+  MPI, multi-host TPU) when one of those launchers says there is more than one process.
+  Otherwise nothing is done (a single process). Safe to call twice.
+
+  Returns:
+    (process_index, process_count).
+  """
+  if _distributed_is_initialized():
+    return jax.process_index(), jax.process_count()
+  num = _env_int("JAX_NUM_PROCESSES")
+  addr = os.environ.get("JAX_COORDINATOR_ADDRESS", "")
+  if num is not None and num > 1:
+    pid = _env_int("JAX_PROCESS_ID")
+    if not addr or pid is None:
+      raise ValueError("JAX_NUM_PROCESSES > 1 needs JAX_COORDINATOR_ADDRESS (host:port) and "
+                       f"JAX_PROCESS_ID; found address={addr!r}, process id={pid!r}")
+    local = os.environ.get("JAX_LOCAL_DEVICE_IDS", "")
+    kw = {}
+    if local:
+      kw["local_device_ids"] = [int(i) for i in local.split(",")]
+    _log.info("jax.distributed.initialize(%s, num_processes=%d, process_id=%d)", addr, num,
+              pid)
+    jax.distributed.initialize(coordinator_address=addr, num_processes=num, process_id=pid,
+                               **kw)
+  elif any((_env_int(k) or 0) > 1 for k in ("SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE")) or (
+      "," in os.environ.get("TPU_WORKER_HOSTNAMES", "")):
+    _log.info("jax.distributed.initialize() with cluster auto-detection")
+    jax.distributed.initialize()
+  return jax.process_index(), jax.process_count()
+
+
+def mesh_shape(mesh_cfg: Mapping[str, int], num_devices: int) -> tuple[int, int, int]:
+  """(data, fsdp, tensor) sizes; one -1 is filled with the remaining devices."""
+  sizes = []
+  for name in MESH_AXES:
+    value = mesh_cfg.get(name, 1)
+    try:
+      sizes.append(int(value))
+    except (TypeError, ValueError) as e:
+      raise ValueError(f"mesh.{name}: expected an int, found {value!r}") from e
+  fill = [i for i, s in enumerate(sizes) if s == -1]
+  if len(fill) > 1:
+    raise ValueError(f"mesh: at most one axis may be -1, found {dict(zip(MESH_AXES, sizes))}")
+  if any(s == 0 or s < -1 for s in sizes):
+    raise ValueError(f"mesh: sizes must be positive or -1, found "
+                     f"{dict(zip(MESH_AXES, sizes))}")
+  if fill:
+    rest = math.prod(s for s in sizes if s != -1)
+    if num_devices % rest:
+      raise ValueError(f"mesh {dict(zip(MESH_AXES, sizes))}: {num_devices} devices are not "
+                       f"divisible by the fixed axes' product {rest}")
+    sizes[fill[0]] = num_devices // rest
+  if math.prod(sizes) != num_devices:
+    raise ValueError(f"mesh {dict(zip(MESH_AXES, sizes))}: product {math.prod(sizes)} != "
+                     f"{num_devices} devices (use -1 on one axis to fill)")
+  return tuple(sizes)
+
+
+def make_mesh(mesh_cfg: Mapping[str, int], devices: Sequence[Any] | None = None) -> Mesh:
+  """The ('data', 'fsdp', 'tensor') mesh over `devices` (default: all), Auto axis types."""
+  devices = list(jax.devices() if devices is None else devices)
+  shape = mesh_shape(mesh_cfg, len(devices))
+  return jax.make_mesh(shape, MESH_AXES, axis_types=(AxisType.Auto,) * len(MESH_AXES),
+                       devices=devices)
+
+
+# ------------------------------------------------------------------------------------------
+# Parameter and state shardings
+# ------------------------------------------------------------------------------------------
+
+
+def normalize_rules(rules: Sequence[Sequence[Any]] | None) -> tuple[tuple[str, Any], ...]:
+  """Rules as ((logical, mesh axes or None), ...); accepts lists from configs."""
+  if rules is None:
+    return DEFAULT_RULES
+  out = []
+  for item in rules:
+    if len(item) != 2:
+      raise ValueError(f"sharding_rules: expected (logical, mesh_axes) pairs, found {item!r}")
+    logical, axes = item
+    if isinstance(axes, (list, tuple)):
+      axes = tuple(axes) if axes else None
+      for a in axes or ():
+        if a not in MESH_AXES:
+          raise ValueError(f"sharding_rules[{logical!r}]: unknown mesh axis {a!r}; expected "
+                           f"one of {MESH_AXES}")
+    elif axes is not None and axes not in MESH_AXES:
+      raise ValueError(f"sharding_rules[{logical!r}]: unknown mesh axis {axes!r}; expected "
+                       f"one of {MESH_AXES}")
+    out.append((str(logical), axes))
+  return tuple(out)
+
+
+def logical_axes(boxed_tree: PyTree) -> dict[str, tuple[str | None, ...]]:
+  """{'/'-joined path: logical names} of every boxed (LogicallyPartitioned) leaf."""
+  out = {}
+  is_box = lambda x: isinstance(x, nn.LogicallyPartitioned)
+  for path, leaf in jax.tree_util.tree_flatten_with_path(boxed_tree, is_leaf=is_box)[0]:
+    if is_box(leaf):
+      out[optim.path_str(path)] = tuple(leaf.names)
+  return out
+
+
+def _axes_size(mesh: Mesh, axes) -> int:
+  if axes is None:
+    return 1
+  axes = axes if isinstance(axes, tuple) else (axes,)
+  return math.prod(mesh.shape[a] for a in axes)
+
+
+def _spec_for(shape: tuple[int, ...], names: Sequence[str | None] | None, mesh: Mesh,
+              rules, fsdp_min_size: int) -> P:
+  """Steps 1-3 of the module docstring for one leaf."""
+  rule_map = dict(rules)
+  dims: list[Any] = [None] * len(shape)
+  if names is not None and len(names) == len(shape):
+    used = set()
+    for i, name in enumerate(names):
+      axes = rule_map.get(name) if name is not None else None
+      if axes is None:
+        continue
+      axes_t = axes if isinstance(axes, tuple) else (axes,)
+      if any(a in used for a in axes_t):      # a mesh axis may appear once per spec
+        continue
+      if shape[i] % _axes_size(mesh, axes):
+        continue
+      dims[i] = axes
+      used.update(axes_t)
+  fsdp = mesh.shape.get("fsdp", 1)
+  used_axes = {a for d in dims if d is not None for a in (d if isinstance(d, tuple) else (d,))}
+  if fsdp > 1 and "fsdp" not in used_axes and math.prod(shape) >= fsdp_min_size:
+    free = [i for i, d in enumerate(dims) if d is None and shape[i] % fsdp == 0]
+    if free:
+      best = max(free, key=lambda i: (shape[i], -i))
+      dims[best] = "fsdp"
+  # Size-1 mesh axes shard nothing; drop them so specs read as what they do.
+  clean = []
+  for d in dims:
+    axes_t = () if d is None else (d if isinstance(d, tuple) else (d,))
+    axes_t = tuple(a for a in axes_t if mesh.shape[a] > 1)
+    clean.append(None if not axes_t else (axes_t[0] if len(axes_t) == 1 else axes_t))
+  return P(*clean)
+
+
+def tree_specs(tree: PyTree, mesh: Mesh, rules=None, *,
+               names_by_path: Mapping[str, Sequence[str | None]] | None = None,
+               fsdp_min_size: int = DEFAULT_FSDP_MIN_SIZE) -> PyTree:
+  """PartitionSpec per leaf of `tree` (arrays or ShapeDtypeStructs; boxed leaves allowed)."""
+  rules = normalize_rules(rules)
+  names_by_path = dict(names_by_path or {})
+  names_by_path.update(logical_axes(tree))
+  tree = nn.meta.unbox(tree)
+  by_shape = {}   # param path -> (shape, spec) for the suffix match of optimiser state
+
+  def spec(path, x):
+    if not hasattr(x, "shape"):
+      return P()
+    p = optim.path_str(path)
+    shape = tuple(x.shape)
+    names = names_by_path.get(p)
+    if names is None:
+      parts = p.split("/")
+      for k in range(1, len(parts)):
+        hit = by_shape.get("/".join(parts[k:]))
+        if hit is not None and hit[0] == shape:
+          return hit[1]
+    return _spec_for(shape, names, mesh, rules, fsdp_min_size)
+
+  # Parameters with logical names first, so optimiser state can inherit from them (keyed by
+  # their path and by the path below the top-level key, e.g. 'params/').
+  for path, x in jax.tree_util.tree_flatten_with_path(tree)[0]:
+    p = optim.path_str(path)
+    if p in names_by_path and hasattr(x, "shape"):
+      hit = (tuple(x.shape), _spec_for(tuple(x.shape), names_by_path[p], mesh, rules,
+                                       fsdp_min_size))
+      by_shape[p] = hit
+      if "/" in p:
+        by_shape.setdefault(p.split("/", 1)[1], hit)
+  return jax.tree_util.tree_map_with_path(spec, tree)
+
+
+def state_shardings(abstract_state: PyTree, mesh: Mesh, rules=None, *,
+                    param_names: Mapping[str, Sequence[str | None]] | None = None,
+                    params_key: str = "params",
+                    fsdp_min_size: int = DEFAULT_FSDP_MIN_SIZE) -> PyTree:
+  """NamedSharding per leaf of a (train) state tree.
+
+  Args:
+    abstract_state: the state's pytree of ShapeDtypeStructs/arrays (a TrainState, dict, ...).
+      Parameter leaves may still be boxed.
+    mesh: the mesh.
+    rules: ((logical, mesh axes), ...) (default DEFAULT_RULES).
+    param_names: {param path (relative to the params subtree): logical names}, from
+      `logical_axes(boxed_params)` when the state's params are already unboxed.
+    params_key: the attribute / key of the params subtree (its paths are prefixed with it).
+    fsdp_min_size: leaves smaller than this are not FSDP-sharded by the shape fallback.
+  """
+  names = {f"{params_key}/{k}": v for k, v in (param_names or {}).items()}
+  specs = tree_specs(abstract_state, mesh, rules, names_by_path=names,
+                     fsdp_min_size=fsdp_min_size)
+  return jax.tree.map(lambda s: NamedSharding(mesh, s), specs,
+                      is_leaf=lambda x: isinstance(x, P))
+
+
+def with_shardings(abstract: PyTree, shardings: PyTree) -> PyTree:
+  """ShapeDtypeStructs carrying `shardings` (restore targets, jit shape checks)."""
+  return jax.tree.map(lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s),
+                      nn.meta.unbox(abstract), shardings)
+
+
+def replicated(mesh: Mesh) -> NamedSharding:
+  return NamedSharding(mesh, P())
+
+
+def batch_sharding(mesh: Mesh) -> NamedSharding:
+  """The batch axis over ('data', 'fsdp'), everything else whole."""
+  return NamedSharding(mesh, P(BATCH_AXES))
+
+
+# ------------------------------------------------------------------------------------------
+# Batches
+# ------------------------------------------------------------------------------------------
+
+
+def shard_batch(local_batch: Mapping[str, Any], mesh: Mesh) -> dict[str, jax.Array]:
+  """Global arrays from this process's numpy batch (leading axis = local batch).
+
+  Each process passes its own shard (batch // process_count clips); the global batch is their
+  concatenation in process order, split over ('data', 'fsdp').
+  """
+  sharding = batch_sharding(mesh)
+  n_batch = mesh.shape["data"] * mesh.shape["fsdp"]
+  out = {}
+  for key, value in local_batch.items():
+    arr = np.asarray(value)
+    if arr.ndim == 0:
+      raise ValueError(f"shard_batch: batch[{key!r}] is a scalar; every array needs a "
+                       "leading batch axis")
+    global_b = arr.shape[0] * jax.process_count()
+    if global_b % n_batch:
+      raise ValueError(f"shard_batch: batch[{key!r}] global batch {global_b} is not divisible "
+                       f"by data*fsdp = {n_batch}")
+    out[key] = jax.make_array_from_process_local_data(sharding, arr)
+  return out
+
+
+# ------------------------------------------------------------------------------------------
+# Jit
+# ------------------------------------------------------------------------------------------
+
+
+def jit_train_step(step_fn: Callable[..., Any], state_sharding: PyTree, mesh: Mesh
+                   ) -> Callable[..., Any]:
+  """`jax.jit(step_fn)` for `step_fn(state, batch) -> (state, metrics)`.
+
+  State in and out on `state_sharding` (donated: the old state's buffers are reused), the batch
+  split over ('data', 'fsdp'), metrics replicated.
+  """
+  return jax.jit(step_fn, in_shardings=(state_sharding, batch_sharding(mesh)),
+                 out_shardings=(state_sharding, replicated(mesh)), donate_argnums=(0,))
+
+
+def describe_shardings(shardings: PyTree, limit: int = 12) -> list[str]:
+  """'path: spec' lines of the sharded leaves (for the start-of-run log)."""
+  lines = []
+  for path, s in jax.tree_util.tree_flatten_with_path(shardings)[0]:
+    if isinstance(s, NamedSharding) and any(d is not None for d in s.spec):
+      lines.append(f"{optim.path_str(path)}: {s.spec}")
+  if len(lines) > limit:
+    lines = lines[:limit] + [f"... ({len(lines)} sharded leaves in all)"]
+  return lines

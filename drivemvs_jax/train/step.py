@@ -1,0 +1,106 @@
+"""The pure train and eval steps.
+
+  loss_fn(params, batch_stats, batch, rng) -> (loss, (terms, new_batch_stats))
+  train_step(state, batch, rng, *, loss_fn, tx, lr_fns) -> (state, metrics)
+
+`make_train_step` binds the dependencies and derives the step's key as
+`fold_in(state.rng, state.step)`, giving `step_fn(state, batch)` for `sharding.jit_train_step`.
+Metrics: every loss term, `l2_grads` (global gradient norm before clipping), `l2_params`,
+`l2_updates`, `lr/<group>` for every parameter group, and `finite` (1 when the loss and every
+term and the gradient norm are finite; the loop stops on 0 and names the offending terms).
+"""
+
+from __future__ import annotations
+
+import functools
+from typing import Any, Callable, Mapping
+
+import jax
+import jax.numpy as jnp
+import optax
+
+from drivemvs_jax import losses as losses_lib
+from drivemvs_jax import metrics as metrics_lib
+from drivemvs_jax.train import optim
+from drivemvs_jax.train.state import TrainState
+
+PyTree = Any
+LossFn = Callable[[PyTree, PyTree, Mapping[str, jax.Array], jax.Array],
+                  tuple[jax.Array, tuple[dict[str, jax.Array], PyTree]]]
+
+
+def model_loss_fn(model, loss_cfg) -> LossFn:
+  """DriveMVS forward in training mode + `losses.total_loss`, BatchNorm stats updated."""
+
+  def loss_fn(params, batch_stats, batch, rng):
+    variables = {"params": params}
+    mutable = []
+    if batch_stats:
+      variables["batch_stats"] = batch_stats
+      mutable = ["batch_stats"]
+    outputs, updates = model.apply(variables, batch, train=True, rngs={"dropout": rng},
+                                   mutable=mutable)
+    loss, terms = losses_lib.total_loss(outputs, batch, loss_cfg)
+    return loss, (terms, updates.get("batch_stats", batch_stats))
+
+  return loss_fn
+
+
+def train_step(state: TrainState, batch: Mapping[str, jax.Array], rng: jax.Array, *,
+               loss_fn: LossFn, tx: optax.GradientTransformation,
+               lr_fns: Mapping[str, Callable[[Any], Any]]
+               ) -> tuple[TrainState, dict[str, jax.Array]]:
+  """One optimiser update; pure (jit it with `sharding.jit_train_step`)."""
+  grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+  (loss, (terms, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, rng)
+  updates, opt_state = tx.update(grads, state.opt_state, state.params)
+  params = optax.apply_updates(state.params, updates)
+  metrics = {k: jnp.asarray(v, jnp.float32) for k, v in terms.items()}
+  metrics["loss"] = jnp.asarray(loss, jnp.float32)
+  metrics["l2_grads"] = optax.tree.norm(grads)
+  metrics["l2_params"] = optax.tree.norm(params)
+  metrics["l2_updates"] = optax.tree.norm(updates)
+  for name, lr in optim.learning_rates(lr_fns, state.step).items():
+    metrics[f"lr/{name}"] = jnp.asarray(lr, jnp.float32)
+  finite = jnp.isfinite(metrics["l2_grads"])
+  for k, v in terms.items():
+    finite &= jnp.isfinite(v)
+  metrics["finite"] = (finite & jnp.isfinite(loss)).astype(jnp.float32)
+  new_state = state.replace(step=state.step + 1, params=params, batch_stats=new_stats,
+                            opt_state=opt_state)
+  return new_state, metrics
+
+
+def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation,
+                    lr_fns: Mapping[str, Callable[[Any], Any]]):
+  """`step_fn(state, batch) -> (state, metrics)` with the key `fold_in(state.rng, step)`."""
+  inner = functools.partial(train_step, loss_fn=loss_fn, tx=tx, lr_fns=lr_fns)
+
+  def step_fn(state, batch):
+    return inner(state, batch, jax.random.fold_in(state.rng, state.step))
+
+  return step_fn
+
+
+def nonfinite_terms(metrics: Mapping[str, Any]) -> list[str]:
+  """Names of the (host) metrics that are NaN/Inf, for the loop's error message."""
+  return sorted(k for k, v in metrics.items() if not bool(jnp.all(jnp.isfinite(v))))
+
+
+def make_eval_step(model) -> Callable[..., dict[str, jax.Array]]:
+  """`eval_step(variables, batch) -> {depth, metrics per image}` (eval-mode forward).
+
+  Metrics are `metrics.depth_metrics_jnp` per reference image `[B*T]` (MAE, AbsRel, tau, ...
+  plus `valid` pixel counts); the loop averages them over images on the host.
+  """
+
+  def eval_step(variables, batch):
+    outputs = model.apply(variables, batch, train=False)
+    pred = outputs["depth"]
+    gt = jnp.asarray(batch["depth"], jnp.float32)
+    b, t = gt.shape[:2]
+    flat = lambda x: x.reshape((b * t,) + x.shape[2:])
+    m = metrics_lib.depth_metrics_jnp(flat(pred), flat(gt))
+    return {"depth": pred, "metrics": m}
+
+  return eval_step

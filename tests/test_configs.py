@@ -1,0 +1,78 @@
+"""Every config file loads with its arguments, and the paper mixture names missing folders."""
+
+import importlib.util
+import pathlib
+
+import pytest
+
+from drivemvs_jax import config_lib, data
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def load(path: str, arg=None):
+  spec = importlib.util.spec_from_file_location("cfg", ROOT / path)
+  module = importlib.util.module_from_spec(spec)
+  spec.loader.exec_module(module)
+  return module.get_config(arg)
+
+
+REQUIRED_TRAIN_KEYS = ("num_steps", "batch_size", "log_every", "checkpoint_every")
+
+
+@pytest.mark.parametrize("path,arg", [
+    ("configs/tiny.py", None), ("configs/tiny.py", "steps=300,size=64x96,batch=4"),
+    ("configs/full.py", None), ("configs/full.py", "synthetic"),
+    ("configs/mvsanywhere.py", None), ("configs/mvsanywhere.py", "size=tiny"),
+    ("configs/mvsanywhere.py", "size=vectors"),
+    ("configs/ablations/pacv_off.py", None), ("configs/ablations/tcc_off.py", "base=full"),
+    ("configs/ablations/std_off.py", None), ("configs/ablations/no_temporal_loss.py", None),
+])
+def test_configs_load_with_required_fields(path, arg):
+  c = load(path, arg)
+  for key in REQUIRED_TRAIN_KEYS:
+    assert key in c.train, key
+  for key in ("data", "fsdp", "tensor"):
+    assert key in c.mesh, key
+  h, w = c.data.image_hw
+  assert h % 16 == 0 and w % 16 == 0
+
+
+def test_ablations_flip_exactly_their_switch():
+  base = load("configs/tiny.py")
+  assert base.model.cost_volume.pacv and base.model.combiner.metric and base.model.decoder.temporal
+  assert not load("configs/ablations/pacv_off.py").model.cost_volume.pacv
+  tcc = load("configs/ablations/tcc_off.py").model
+  assert not tcc.combiner.metric and not tcc.prompt_encoder.enabled
+  assert not load("configs/ablations/std_off.py").model.decoder.temporal
+  assert load("configs/ablations/no_temporal_loss.py").loss.beta == 0.0
+  assert load("configs/mvsanywhere.py", "size=tiny").model.cost_volume.pacv is False
+
+
+def test_short_runs_keep_the_schedule_shape():
+  c = config_lib.base_config(variant="test", image_hw=(64, 96), frames=2, sources=2,
+                             batch_size=2, num_steps=1000)
+  assert c.optim.schedules.matching.boundaries == (100,)
+  assert c.optim.schedules.tcc.num_steps == 1000
+  tiny = load("configs/tiny.py", "steps=1000")  # from scratch: drop at 80%, higher rates
+  assert tiny.optim.schedules.matching.boundaries == (800,)
+  assert tiny.optim.schedules.mono.base_lr == tiny.optim.schedules.tcc.base_lr == 2e-4
+  paper = load("configs/full.py")
+  assert paper.optim.schedules.matching.boundaries == (24_000,)
+  assert paper.optim.schedules.tcc.num_steps == 240_000
+
+
+def test_parse_arg_types_and_errors():
+  a = config_lib.parse_arg("synthetic,steps=10,size=64x96", synthetic=False, steps=1, size="")
+  assert a.synthetic is True and a.steps == 10 and a.size == "64x96"
+  with pytest.raises(ValueError, match="unknown"):
+    config_lib.parse_arg("nope=1", steps=1)
+
+
+def test_full_config_names_the_missing_dataset_folder(tmp_path):
+  c = load("configs/full.py", f"root={tmp_path}/drivemvs")
+  assert c.data.sources.vkitti2.root == f"{tmp_path}/drivemvs/vkitti2"
+  c.data_root = str(tmp_path / "elsewhere")  # one override moves every source root
+  assert c.data.sources.tartanair.root == f"{tmp_path}/elsewhere/tartanair"
+  with pytest.raises(data.sources.DataError, match=str(tmp_path / "elsewhere")):
+    data.make_iterator(c.data, "train", seed=0)

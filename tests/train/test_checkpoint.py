@@ -1,0 +1,214 @@
+"""Orbax checkpoints with the Grain iterator, resume precedence, init_from (train/checkpoint.py)."""
+
+import os
+import pathlib
+import random
+import signal
+import subprocess
+import sys
+import time
+
+import jax
+import jax.numpy as jnp
+import ml_collections
+import numpy as np
+import pytest
+from jax.sharding import PartitionSpec as P
+
+import train_standin as standin
+from drivemvs_jax.train import checkpoint, optim, sharding, state as state_lib
+
+HERE = pathlib.Path(__file__).parent
+
+
+def _equal_trees(a, b):
+  la, ta = jax.tree.flatten(a)
+  lb, tb = jax.tree.flatten(b)
+  assert ta == tb
+  for x, y in zip(la, lb):
+    np.testing.assert_array_equal(np.asarray(x), np.asarray(y))
+
+
+@pytest.fixture(scope="module")
+def trained():
+  mesh = sharding.make_mesh({"data": 4, "fsdp": 2, "tensor": 1})
+  st, shs, step, it, _ = standin.run(mesh, 3)
+  return mesh, st, shs, step, it
+
+
+def test_round_trip_bit_exact_with_data_iterator(trained, tmp_path):
+  mesh, st, shs, step, it = trained
+  with checkpoint.Checkpointer(tmp_path / "ck", keep=2) as ck:
+    assert ck.save(3, st, it, {"model": {"x": (1, 2)}}, force=True)
+    ck.wait()
+    it_new = standin.make_iterator(8)
+    restored, cfg = ck.restore(None, state_lib.abstract_with_shardings(st, shs), it_new)
+  assert cfg == {"model": {"x": [1, 2]}}
+  _equal_trees(restored, st)
+  assert restored.params["combiner"]["fc1"]["kernel"].sharding == \
+      st.params["combiner"]["fc1"]["kernel"].sharding
+  # The restored iterator yields the identical next batches, and training continues the same.
+  b_orig, b_new = next(it), next(it_new)
+  for k in b_orig:
+    np.testing.assert_array_equal(b_orig[k], b_new[k])
+  st_copy = jax.tree.map(lambda x: x.copy(), st)   # the step donates its input state
+  s1, m1 = step(st_copy, sharding.shard_batch(standin.device_batch(b_orig), mesh))
+  s2, m2 = step(restored, sharding.shard_batch(standin.device_batch(b_new), mesh))
+  assert m1["loss"] == m2["loss"]
+  _equal_trees(s1.params, s2.params)
+  assert (tmp_path / "ck" / "3" / "data").is_dir()
+  assert (tmp_path / "ck" / "3" / "config").is_dir()
+
+
+def test_restore_onto_a_different_mesh(trained, tmp_path):
+  mesh, st, shs, _, _ = trained
+  with checkpoint.Checkpointer(tmp_path / "ck") as ck:
+    ck.save(3, st, force=True)
+  other = sharding.make_mesh({"data": 1, "fsdp": 8, "tensor": 1})
+  abstract, names = state_lib.abstract_train_state(
+      standin.init_fn(standin.StandIn()),
+      optim.build_optimizer(optim.default_optim_config(),
+                            jax.tree.map(lambda x: x, st.params), total_steps=100)[0],
+      jax.random.PRNGKey(0))
+  shs8 = sharding.state_shardings(abstract, other, None, param_names=names, fsdp_min_size=64)
+  with checkpoint.Checkpointer(tmp_path / "ck") as ck:
+    restored, _ = ck.restore(3, state_lib.abstract_with_shardings(abstract, shs8))
+  k = restored.params["combiner"]["fc1"]["kernel"]
+  assert k.sharding.spec == P("fsdp", None) and k.sharding.mesh.shape["fsdp"] == 8
+  assert k.addressable_shards[0].data.shape == (4, 64)
+  _equal_trees(jax.tree.map(np.asarray, restored), jax.tree.map(np.asarray, st))
+
+
+def test_keep_last_and_interval(tmp_path):
+  tree = {"w": jnp.zeros((4,))}
+  with checkpoint.Checkpointer(tmp_path / "ck", keep=2, save_every=2) as ck:
+    saved = [ck.save(s, {"w": tree["w"] + s}) for s in range(1, 8)]
+    ck.wait()
+    # Orbax always writes the first save; after that only multiples of save_every.
+    assert saved[1:] == [True, False, True, False, True, False]
+    assert ck.save(7, {"w": tree["w"] + 7}, force=True)
+    ck.wait()
+    assert ck.all_steps() == [6, 7]
+    out, _ = ck.restore(6, {"w": jax.ShapeDtypeStruct((4,), jnp.float32)})
+  np.testing.assert_array_equal(out["w"], np.full(4, 6.0))
+
+
+def test_config_json_round_trip(tmp_path):
+  cfg = ml_collections.ConfigDict({"a": 1, "b": {"c": (1, 2), "d": "x"}})
+  checkpoint.write_config(tmp_path, cfg)
+  back = checkpoint.read_config(tmp_path)
+  assert back.a == 1 and list(back.b.c) == [1, 2] and back.b.d == "x"
+
+
+def test_resume_precedence(tmp_path):
+  cfg = ml_collections.ConfigDict({"resume": "", "init_from": ""})
+  work = tmp_path / "work"
+  assert checkpoint.resolve_init(work, cfg).kind == "scratch"
+  npz = tmp_path / "weights.npz"
+  np.savez(npz, **{"decoder/kernel": np.zeros((2, 2), np.float32)})
+  cfg.init_from = str(npz)
+  src = checkpoint.resolve_init(work, cfg)
+  assert (src.kind, src.directory) == ("init_from", npz)
+  other = tmp_path / "other_run"
+  with checkpoint.Checkpointer(other / checkpoint.CHECKPOINT_SUBDIR) as ck:
+    ck.save(5, {"params": {"w": jnp.ones(3)}}, force=True)
+    ck.save(9, {"params": {"w": jnp.ones(3)}}, force=True)
+  cfg.resume = str(other)                             # a workdir: its latest step
+  src = checkpoint.resolve_init(work, cfg)
+  assert (src.kind, src.step) == ("resume", 9)
+  cfg.resume = str(other / "checkpoints" / "5")       # one step directory
+  src = checkpoint.resolve_init(work, cfg)
+  assert (src.kind, src.step, src.directory) == ("resume", 5, other / "checkpoints")
+  with checkpoint.Checkpointer(work / checkpoint.CHECKPOINT_SUBDIR) as ck:
+    ck.save(2, {"params": {"w": jnp.ones(3)}}, force=True)
+  src = checkpoint.resolve_init(work, cfg)
+  assert (src.kind, src.step) == ("workdir", 2)
+  cfg2 = ml_collections.ConfigDict({"resume": str(tmp_path / "nothing"), "init_from": ""})
+  with pytest.raises(FileNotFoundError, match="not a checkpoint"):
+    checkpoint.resolve_init(tmp_path / "w2", cfg2)
+
+
+def test_init_from_with_dont_load(trained, tmp_path):
+  _, st, _, _, _ = trained
+  flat = {p: np.asarray(x) + 1.0 for p, x in zip(optim.param_paths(st.params),
+                                                 jax.tree.leaves(st.params))}
+  flat.pop("mono_encoder/cls_token")
+  flat["unused/thing"] = np.zeros(3, np.float32)
+  from safetensors.numpy import save_file
+  for path in (tmp_path / "w.npz", tmp_path / "w.safetensors"):
+    if path.suffix == ".npz":
+      np.savez(path, **flat)
+    else:
+      save_file({k.replace("/", "."): v for k, v in flat.items()}, str(path))
+    new, report = checkpoint.load_params(st.params, path, dont_load=[r"^decoder/"])
+    assert sorted(report.skipped) == ["decoder/bias", "decoder/kernel"]
+    assert report.missing == ["mono_encoder/cls_token"]
+    assert report.unused == ["unused/thing"]
+    assert len(report.loaded) == len(jax.tree.leaves(st.params)) - 3   # - skipped - missing
+    np.testing.assert_array_equal(new["decoder"]["kernel"], st.params["decoder"]["kernel"])
+    np.testing.assert_array_equal(new["combiner"]["fc1"]["kernel"],
+                                  np.asarray(st.params["combiner"]["fc1"]["kernel"]) + 1.0)
+    assert new["combiner"]["fc1"]["kernel"].sharding == \
+        st.params["combiner"]["fc1"]["kernel"].sharding
+  # An Orbax workdir as the params source.
+  with checkpoint.Checkpointer(tmp_path / "run" / "checkpoints") as ck:
+    ck.save(1, st, force=True)
+  new, report = checkpoint.load_params(st.params, tmp_path / "run")
+  assert not report.missing and not report.skipped
+  _equal_trees(jax.tree.map(np.asarray, new), jax.tree.map(np.asarray, st.params))
+  bad = {"decoder/kernel": np.zeros((1, 1), np.float32)}
+  np.savez(tmp_path / "bad.npz", **bad)
+  with pytest.raises(ValueError, match="'decoder/kernel' has shape"):
+    checkpoint.load_params(st.params, tmp_path / "bad.npz")
+
+
+_KILL_SCRIPT = r'''
+import sys, jax, jax.numpy as jnp
+sys.path.insert(0, sys.argv[2])
+from drivemvs_jax.train import checkpoint
+ck = checkpoint.Checkpointer(sys.argv[1], keep=3)
+for step in range(1, 1000):
+  ck.save(step, {"w": jnp.full((2_000_000,), float(step)), "step": jnp.int32(step)}, force=True)
+  print(step, flush=True)
+'''
+
+
+@pytest.mark.slow
+def test_sigkill_during_async_save_leaves_a_restorable_step(tmp_path):
+  env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="")
+  proc = subprocess.Popen([sys.executable, "-c", _KILL_SCRIPT, str(tmp_path / "ck"),
+                           str(HERE.parents[1])], stdout=subprocess.PIPE, env=env, text=True)
+  started = 0
+  while started < 3:                       # let it write a few steps, then kill mid-save
+    line = proc.stdout.readline()
+    if not line:
+      raise AssertionError(f"save loop exited early (rc {proc.poll()})")
+    started = int(line)
+  time.sleep(random.uniform(0.0, 0.3))
+  proc.send_signal(signal.SIGKILL)
+  proc.wait()
+  with checkpoint.Checkpointer(tmp_path / "ck") as ck:
+    latest = ck.latest_step()
+    assert latest is not None and latest >= 2
+    target = {"w": jax.ShapeDtypeStruct((2_000_000,), jnp.float32),
+              "step": jax.ShapeDtypeStruct((), jnp.int32)}
+    out, _ = ck.restore(latest, target)
+  assert int(out["step"]) == latest
+  np.testing.assert_array_equal(np.asarray(out["w"][:5]), np.full(5, float(latest)))
+  assert float(jnp.min(out["w"])) == float(jnp.max(out["w"])) == latest
+
+
+def test_restore_variables_reads_params_and_batch_stats_without_a_model(tmp_path):
+  from drivemvs_jax.train import state as state_lib
+  params = {"dense": {"kernel": np.arange(6, dtype=np.float32).reshape(2, 3)}}
+  stats = {"bn": {"mean": np.ones(3, np.float32)}}
+  st = state_lib.TrainState(step=jnp.asarray(5, jnp.int32), params=params, batch_stats=stats,
+                            opt_state={"mu": np.zeros(3, np.float32)},
+                            rng=jnp.zeros(2, jnp.uint32))
+  with checkpoint.Checkpointer(tmp_path / checkpoint.CHECKPOINT_SUBDIR, async_save=False) as c:
+    c.save(5, st, force=True)
+  variables = checkpoint.restore_variables(tmp_path)
+  np.testing.assert_array_equal(variables["params"]["dense"]["kernel"], params["dense"]["kernel"])
+  np.testing.assert_array_equal(variables["batch_stats"]["bn"]["mean"], stats["bn"]["mean"])
+  with pytest.raises(FileNotFoundError, match="no checkpoints"):
+    checkpoint.restore_variables(tmp_path / "elsewhere")

@@ -1,0 +1,180 @@
+"""The training loop end to end on the `test` model (train/loop.py, train/step.py, train.py).
+
+Compiling the test model's init, train and eval steps takes minutes on a 2-core CPU, so the
+runs are shared: one 1-device run `A` (a subprocess, populating a persistent compilation cache
+that the resumed and SIGKILLed runs reuse), one in-process 8-device run `B` (data=4, fsdp=2)
+and one 2-process x 4-device run. Every test here is marked slow.
+"""
+
+import json
+import os
+import pathlib
+import random
+import re
+import signal
+import time
+
+import jax
+import numpy as np
+import pytest
+from jax.sharding import PartitionSpec as P
+
+import loop_test_config
+import multihost
+from drivemvs_jax.train import checkpoint, loop
+
+pytestmark = pytest.mark.slow
+STEPS = 6
+CONFIG = str(pathlib.Path(loop_test_config.__file__))
+REQUIRED = ("step", "loss", "depth", "grad", "normals", "temporal", "sky", "l2_grads",
+            "lr/matching", "lr/tcc", "lr/mono")
+
+
+def _metrics(workdir):
+  """{step: last logged train row} (a resumed run may log a step twice)."""
+  rows = [json.loads(l) for l in (pathlib.Path(workdir) / "metrics.jsonl").read_text()
+          .splitlines()]
+  train = {r["step"]: r for r in rows if "loss" in r}
+  evals = [r for r in rows if "eval/abs_rel" in r]
+  return train, evals
+
+
+def _final_params(workdir, step):
+  """{param path: numpy array} of a checkpoint step."""
+  return checkpoint.read_params_file(pathlib.Path(workdir) / "checkpoints" / str(step))
+
+
+def _run_subprocess(workdir, overrides, devices=1, num_processes=1):
+  args = ["loop", CONFIG, str(workdir), json.dumps(overrides)]
+  return multihost.launch(args, num_processes=num_processes, devices_per_process=devices)
+
+
+@pytest.fixture(scope="module")
+def cache_dir(tmp_path_factory):
+  """The subprocesses' persistent compilation cache (DRIVEMVS_TEST_JAX_CACHE keeps one across
+  sessions for local reruns; the default is fresh per session)."""
+  return os.environ.get("DRIVEMVS_TEST_JAX_CACHE") or str(tmp_path_factory.mktemp("jax_cache"))
+
+
+@pytest.fixture(scope="module")
+def run_a(tmp_path_factory, cache_dir):
+  """1 device, 6 steps from scratch, uninterrupted."""
+  work = tmp_path_factory.mktemp("run_a")
+  logs = _run_subprocess(work, {"train.compilation_cache_dir": cache_dir})
+  return work, logs
+
+
+def test_run_writes_everything(run_a):
+  work, _ = run_a
+  cfg = json.loads((work / "config.json").read_text())
+  assert cfg["train"]["num_steps"] == STEPS and cfg["model"]["combiner"]["depth"] == 6
+  train, evals = _metrics(work)
+  assert sorted(train) == list(range(1, STEPS + 1))
+  for row in train.values():
+    missing = [k for k in REQUIRED if k not in row]
+    assert not missing, missing
+    assert np.isfinite(row["loss"])
+  np.testing.assert_allclose(train[1]["lr/matching"], 1e-4, rtol=1e-6)
+  np.testing.assert_allclose(train[4]["lr/matching"], 1e-5, rtol=1e-6)   # boundary 3
+  assert len(evals) == 1 and evals[0]["step"] == STEPS
+  assert all(k in evals[0] for k in ("eval/mae", "eval/abs_rel", "eval/tau"))
+  assert (work / "pictures" / f"step_{STEPS:06d}_0.png").stat().st_size > 0
+  steps = sorted(int(p.name) for p in (work / "checkpoints").iterdir() if p.name.isdigit())
+  assert steps == [2, 4, 6]
+  assert (work / "checkpoints" / "6" / "data" / "process_0-of-1.json").exists()
+
+
+def test_second_invocation_resumes(run_a, tmp_path, cache_dir):
+  import shutil
+  work_a, _ = run_a
+  work = tmp_path / "resumed"
+  shutil.copytree(work_a, work)
+  logs = _run_subprocess(work, {"train.compilation_cache_dir": cache_dir,
+                                "train.num_steps": STEPS + 2})
+  assert f"resumed from {work / 'checkpoints'} step {STEPS} (workdir)" in logs[0]
+  assert "training from scratch" not in logs[0]
+  train, _ = _metrics(work)
+  assert sorted(train) == list(range(1, STEPS + 3))
+  assert (work / "checkpoints" / str(STEPS + 2)).is_dir()
+
+
+def test_exact_resume_after_sigkill(run_a, tmp_path, cache_dir):
+  work_a, _ = run_a
+  work = tmp_path / "killed"
+  overrides = json.dumps({"train.compilation_cache_dir": cache_dir})
+  env = multihost.worker_env(devices=1)
+  proc = multihost.popen(["loop", CONFIG, str(work), overrides], env)
+  kill_after = random.randint(2, STEPS - 1)
+  seen = []
+  for line in proc.stdout:
+    seen.append(line)
+    m = re.search(r"step (\d+)/%d" % STEPS, line)
+    if m and int(m.group(1)) >= kill_after:
+      break
+  time.sleep(random.uniform(0.0, 1.0))
+  proc.send_signal(signal.SIGKILL)
+  proc.wait()
+  assert any(f"step {kill_after}/" in l for l in seen), "".join(seen[-20:])
+  _run_subprocess(work, {"train.compilation_cache_dir": cache_dir})
+  train_k, _ = _metrics(work)
+  train_a, _ = _metrics(work_a)
+  assert sorted(train_k) == sorted(train_a)
+  for s in train_a:
+    assert train_k[s]["loss"] == train_a[s]["loss"], (s, kill_after)
+  pa, pk = _final_params(work_a, STEPS), _final_params(work, STEPS)
+  assert sorted(pa) == sorted(pk) and len(pa) > 100
+  for key in pa:
+    np.testing.assert_array_equal(pk[key], pa[key], err_msg=key)
+
+
+@pytest.fixture(scope="module")
+def run_b(tmp_path_factory):
+  """In-process, the conftest's 8 host devices: data=4, fsdp=2."""
+  work = tmp_path_factory.mktemp("run_b")
+  config = loop_test_config.get_config({"mesh.data": 4, "mesh.fsdp": 2,
+                                        "train.eval_every": 0})
+  state = loop.train_and_evaluate(config, work)
+  return work, state
+
+
+def _compare(rows, ref):
+  """The total loss to rtol 1e-4 at every step. Step 1 (identical params) to 1e-5 in every
+  term and the gradient norm; after that Adam turns reduction-order noise into parameter
+  differences (measured: gradient norm 3.5e-3, temporal term 1.8e-4 relative by step 4), so
+  the terms and gradient norms are held to 1e-2."""
+  assert sorted(rows) == sorted(ref)
+  steps = sorted(ref)
+  np.testing.assert_allclose([rows[s]["loss"] for s in steps], [ref[s]["loss"] for s in steps],
+                             rtol=1e-4)
+  for key in ("loss", "depth", "temporal", "l2_grads"):
+    np.testing.assert_allclose(rows[1][key], ref[1][key], rtol=1e-5, err_msg=key)
+    np.testing.assert_allclose([rows[s][key] for s in steps], [ref[s][key] for s in steps],
+                               rtol=1e-2, err_msg=key)
+
+
+def test_sharded_equals_unsharded(run_a, run_b):
+  _compare(_metrics(run_b[0])[0], _metrics(run_a[0])[0])
+
+
+def test_params_and_opt_state_are_sharded(run_b):
+  _, state = run_b
+  specs = {p: x.sharding.spec for p, x in
+           ((jax.tree_util.keystr(p), x) for p, x in
+            jax.tree_util.tree_flatten_with_path(state.params)[0])}
+  fsdp = [p for p, s in specs.items() if "fsdp" in str(s)]
+  assert len(fsdp) > len(specs) // 3, (len(fsdp), len(specs))
+  qkv = [p for p in specs if "combiner" in p and "qkv" in p and "kernel" in p][0]
+  assert specs[qkv] == P("fsdp", None), specs[qkv]
+  opt_sharded = [x for x in jax.tree.leaves(state.opt_state)
+                 if hasattr(x, "sharding") and "fsdp" in str(x.sharding.spec)]
+  assert len(opt_sharded) >= 2 * len(fsdp) - 4      # mu and nu of (nearly) every sharded param
+  x = opt_sharded[0]
+  assert x.addressable_shards[0].data.size * 2 == x.size
+
+
+def test_two_processes_match_one_process(run_b, tmp_path, cache_dir):
+  work = tmp_path / "two"
+  _run_subprocess(work, {"mesh.data": 4, "mesh.fsdp": 2, "train.eval_every": 0,
+                        "train.compilation_cache_dir": cache_dir}, devices=4, num_processes=2)
+  _compare(_metrics(work)[0], _metrics(run_b[0])[0])
+  assert (work / "checkpoints" / str(STEPS) / "data" / "process_1-of-2.json").exists()
