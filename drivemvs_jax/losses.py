@@ -24,10 +24,10 @@ from typing import Any, Mapping, Sequence
 import jax
 import jax.numpy as jnp
 import ml_collections
-import numpy as np
 
 from drivemvs_jax.geometry import cameras
-from drivemvs_jax.geometry import warp
+from drivemvs_jax.geometry import filters
+from drivemvs_jax.geometry import normals as normals_lib
 from drivemvs_jax.metrics import nearest_resize
 
 Array = Any
@@ -35,102 +35,10 @@ Array = Any
 # Offset inside the inverse depth of the gradient loss (MVSAnywhere: 1 / (d + 1e-6)).
 INV_DEPTH_EPS = 1e-6
 
-_BORDERS = ("zeros", "replicate", "reflect")
-
 
 # ------------------------------------------------------------------------------------------
-# Filters (kornia semantics) and their mask counterparts
+# Mask counterparts of the filters (drivemvs_jax/geometry/filters.py)
 # ------------------------------------------------------------------------------------------
-
-
-def _sobel_kernels() -> np.ndarray:
-  """kornia's normalised Sobel pair as `[3, 3, 2]` (d/dx, d/dy), cross-correlation taps / 8."""
-  d_dx = np.array([[-1, 0, 1], [-2, 0, 2], [-1, 0, 1]], np.float32) / 8.0
-  return np.stack([d_dx, d_dx.T], axis=-1)
-
-
-def _gaussian_kernel(size: int, sigma: float) -> np.ndarray:
-  """kornia's `get_gaussian_kernel2d` (outer product of the normalised 1-D window), `[k, k, 1]`."""
-  x = np.arange(size, dtype=np.float64) - size // 2
-  if size % 2 == 0:
-    x = x + 0.5
-  g = np.exp(-(x ** 2) / (2.0 * sigma ** 2))
-  g = g / g.sum()
-  return np.outer(g, g).astype(np.float32)[..., None]
-
-
-_PASCAL = (np.outer([1.0, 2.0, 1.0], [1.0, 2.0, 1.0]) / 16.0).astype(np.float32)[..., None]
-
-
-def _border_index(n: int, pad: int, border: str) -> np.ndarray:
-  """Source index of each padded position `-pad .. n + pad - 1` ("replicate" or "reflect")."""
-  i = np.arange(-pad, n + pad)
-  if border == "replicate":
-    return np.clip(i, 0, n - 1)
-  if n <= pad:
-    raise ValueError(f"reflect padding of {pad} needs more than {pad} pixels, got {n}")
-  i = np.abs(i)
-  return np.where(i > n - 1, 2 * (n - 1) - i, i)
-
-
-def _pad_hw(x: jax.Array, pad: int, border: str, constant=0) -> jax.Array:
-  """Pads the last two axes by `pad` with `border` ("zeros": `constant`, "replicate",
-  "reflect" = PyTorch reflect, the edge pixel not repeated).
-
-  Replicate and reflect are written as slices and one concatenate per axis: about half the
-  graph of `jnp.pad(mode="edge"/"reflect")` under `jax.grad`.
-  """
-  if border not in _BORDERS:
-    raise ValueError(f"unknown border {border!r} (expected one of {sorted(_BORDERS)})")
-  if pad == 0:
-    return x
-  if border == "zeros":
-    widths = [(0, 0)] * (x.ndim - 2) + [(pad, pad), (pad, pad)]
-    return jnp.pad(x, widths, constant_values=constant)
-  for axis in (x.ndim - 2, x.ndim - 1):
-    n = x.shape[axis]
-    src = _border_index(n, pad, border)
-    parts = [jax.lax.slice_in_dim(x, int(i), int(i) + 1, axis=axis) for i in src[:pad]]
-    parts.append(x)
-    parts += [jax.lax.slice_in_dim(x, int(i), int(i) + 1, axis=axis) for i in src[-pad:]]
-    x = jnp.concatenate(parts, axis=axis)
-  return x
-
-
-def filter2d(x: Array, kernel: np.ndarray, border: str, stride: int = 1) -> jax.Array:
-  """Cross-correlation of the last two axes of `x [..., H, W]` with `kernel [k, k, C_out]`.
-
-  One XLA convolution (a shifted-slice sum compiles 2-3x slower under `jax.grad`), at
-  `Precision.HIGHEST` so that GPUs do not drop to TF32: the losses difference nearly equal
-  inverse depths. Padding (k // 2 each side) by `border` ("zeros", "replicate", "reflect" =
-  PyTorch reflect), then `stride`. Returns `[..., H_out, W_out, C_out]`.
-  """
-  x = jnp.asarray(x, jnp.float32)
-  lead, (height, width) = x.shape[:-2], x.shape[-2:]
-  padded = _pad_hw(x.reshape((-1, height, width)), kernel.shape[0] // 2, border)
-  out = jax.lax.conv_general_dilated(
-      padded[..., None], jnp.asarray(kernel[:, :, None, :]), (stride, stride), "VALID",
-      dimension_numbers=("NHWC", "HWIO", "NHWC"), precision=jax.lax.Precision.HIGHEST)
-  return out.reshape(lead + out.shape[1:])
-
-
-def sobel(x: Array) -> tuple[jax.Array, jax.Array]:
-  """kornia `spatial_gradient`: Sobel (d/dx, d/dy) / 8 with replicate border, `[..., H, W]`."""
-  out = filter2d(x, _sobel_kernels(), "replicate")
-  return out[..., 0], out[..., 1]
-
-
-def gaussian_blur(x: Array, size: int = 5, sigma: float = 2.0) -> jax.Array:
-  """kornia `gaussian_blur2d((size, size), (sigma, sigma))` with its reflect border."""
-  return filter2d(x, _gaussian_kernel(size, sigma), "reflect")[..., 0]
-
-
-def blur_pool2d(x: Array) -> jax.Array:
-  """kornia `blur_pool2d(x, 3)`: Pascal 3x3 / 16, stride 2, zero padding 1, on `[..., H, W]`.
-
-  Output `[..., ceil(H/2), ceil(W/2)]`; output pixel o sees input pixels 2o-1, 2o, 2o+1.
-  """
-  return filter2d(x, _PASCAL, "zeros", stride=2)[..., 0]
 
 
 def _all_in_window(padded: jax.Array, size: int, stride: int) -> jax.Array:
@@ -155,13 +63,13 @@ def erode_mask(mask: Array, size: int, border: str) -> jax.Array:
     border: "reflect", "replicate" or "zeros".
   """
   mask = jnp.asarray(mask, bool)
-  return _all_in_window(_pad_hw(mask, size // 2, border, constant=True), size, 1)
+  return _all_in_window(filters.pad_hw(mask, size // 2, border, constant=True), size, 1)
 
 
 def blur_pool_mask(mask: Array) -> jax.Array:
   """Validity after `blur_pool2d`: all 3x3 taps of an output pixel valid (zero pad is valid)."""
   mask = jnp.asarray(mask, bool)
-  return _all_in_window(_pad_hw(mask, 1, "zeros", constant=True), 3, 2)
+  return _all_in_window(filters.pad_hw(mask, 1, "zeros", constant=True), 3, 2)
 
 
 # ------------------------------------------------------------------------------------------
@@ -329,8 +237,8 @@ def gradient_loss(depth_pred: Array, gt: Array, mask: Array, num_scales: int = 4
   both, valid_s = jnp.stack([depth_pred, gt]), valid
   for s in range(num_scales):
     if s > 0:
-      both, valid_s = blur_pool2d(both), blur_pool_mask(valid_s)
-    gx, gy = sobel(1.0 / (both + INV_DEPTH_EPS))
+      both, valid_s = filters.blur_pool2d(both), blur_pool_mask(valid_s)
+    gx, gy = filters.sobel(1.0 / (both + INV_DEPTH_EPS))
     grad_mask = erode_mask(valid_s, 3, "replicate")
     error = jnp.abs(gx[0] - gx[1]) + jnp.abs(gy[0] - gy[1])
     count = jnp.sum(grad_mask.astype(jnp.float32))
@@ -341,26 +249,6 @@ def gradient_loss(depth_pred: Array, gt: Array, mask: Array, num_scales: int = 4
 # ------------------------------------------------------------------------------------------
 # Normals
 # ------------------------------------------------------------------------------------------
-
-
-def normals_from_depth(depth: Array, invK: Array, blur: bool = True) -> jax.Array:
-  """Unit camera-frame normals `[..., H, W, 3]` from z-depth `[..., H, W]` (MVSAnywhere).
-
-  Gaussian blur 5x5, sigma 2, reflect border; back-project the pixel centres (+0.5) with
-  `invK [..., 3, 3]` (`geometry.warp.backproject`); Sobel (/8, replicate) of X, Y, Z; normalised
-  `cross(d/dx, d/dy)` (a fronto-parallel plane gives +z). Same values as
-  `geometry.normals.normals_from_depth`, but with convolution filters (faster to compile under
-  grad) and the norm floored inside the square root, so the gradient stays finite for a
-  degenerate zero cross product (F.normalize's max(|n|, 1e-12) has the same forward value).
-  """
-  depth = jnp.asarray(depth, jnp.float32)
-  if blur:
-    depth = gaussian_blur(depth)
-  points = warp.backproject(depth, invK)  # [..., H, W, 3]
-  d_dx, d_dy = sobel(jnp.moveaxis(points, -1, -3))  # [..., 3, H, W] each
-  normal = jnp.cross(jnp.moveaxis(d_dx, -3, -1), jnp.moveaxis(d_dy, -3, -1))
-  sq_norm = jnp.sum(normal * normal, axis=-1, keepdims=True)
-  return normal / jnp.sqrt(jnp.maximum(sq_norm, 1e-24))
 
 
 def normals_valid_mask(mask: Array) -> jax.Array:
@@ -395,7 +283,7 @@ def normals_loss(pred_depth: Array, gt_depth: Array, mask: Array, invK: Array,
   gt_filled = jax.lax.stop_gradient(jnp.where(valid, gt_depth, 1.0))
   # One normals graph for both (stacked on a new leading axis); the GT half carries no gradient.
   invK = jnp.broadcast_to(jnp.asarray(invK, jnp.float32), pred_depth.shape[:-2] + (3, 3))
-  n_both = normals_from_depth(jnp.stack([pred_depth, gt_filled]), jnp.stack([invK, invK]))
+  n_both = normals_lib.normals_from_depth(jnp.stack([pred_depth, gt_filled]), jnp.stack([invK, invK]))
   n_pred, n_gt = n_both[0], jax.lax.stop_gradient(n_both[1])
   both = normals_valid_mask(valid) & dense[..., None, None]
   per_px = 0.5 * (1.0 - jnp.sum(n_pred * n_gt, axis=-1))

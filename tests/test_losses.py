@@ -12,6 +12,7 @@ import pytest
 import scipy.ndimage
 
 from drivemvs_jax import losses
+from drivemvs_jax.geometry import filters
 from drivemvs_jax.geometry import normals as normals_lib
 from drivemvs_jax.metrics import nearest_indices
 
@@ -102,8 +103,7 @@ def rand_scene(seed, shape=(2, 3, 16, 20), invalid=0.0):
 # Jitted once per module: op-by-op dispatch of the filter loops costs more than compiling.
 gradient_loss = jax.jit(losses.gradient_loss)
 normals_loss = jax.jit(losses.normals_loss)
-normals_from_depth = jax.jit(losses.normals_from_depth)
-shared_normals_from_depth = jax.jit(normals_lib.normals_from_depth)
+normals_from_depth = jax.jit(normals_lib.normals_from_depth)
 multiscale_log_l1 = jax.jit(losses.multiscale_log_l1, static_argnames=("trim", "weighting"))
 masked_quantile = jax.jit(losses.masked_quantile, static_argnames=("q",))
 erode_mask = jax.jit(losses.erode_mask, static_argnames=("size", "border"))
@@ -138,16 +138,15 @@ def test_ref_correlate_matches_scipy():
 @pytest.mark.parametrize("hw", [(9, 12), (8, 11)])
 def test_blur_pool_matches_reference(hw):
   x = np.random.default_rng(1).uniform(1, 5, size=(2,) + hw)
-  out = np.asarray(losses.blur_pool2d(jnp.asarray(x, jnp.float32)))
+  out = np.asarray(filters.blur_pool2d(jnp.asarray(x, jnp.float32)))
   ref = ref_blur_pool(x)
   assert out.shape == ref.shape == (2, (hw[0] + 1) // 2, (hw[1] + 1) // 2)
   np.testing.assert_allclose(out, ref, rtol=1e-6)
 
 
-@pytest.mark.parametrize("impl", ["losses", "geometry.normals"])
-def test_sobel_and_gaussian_match_reference(impl):
-  """Both the losses' conv filters and geometry.normals' slice filters match float64."""
-  mod = losses if impl == "losses" else normals_lib
+def test_sobel_and_gaussian_match_reference():
+  """The convolution filters match float64 correlations with kornia's borders."""
+  mod = filters
   x = np.random.default_rng(2).uniform(1, 5, size=(2, 9, 12))
   gx, gy = jax.jit(mod.sobel)(jnp.asarray(x, jnp.float32))
   rx, ry = ref_sobel(x)
@@ -266,9 +265,6 @@ def test_normals_from_depth_matches_reference_and_tilted_plane():
   got = np.asarray(normals_from_depth(jnp.asarray(depth, jnp.float32),
                                              jnp.asarray(invK, jnp.float32)))
   np.testing.assert_allclose(got, ref_normals(depth, invK), atol=1e-5)  # measured 2.6e-6
-  shared = shared_normals_from_depth(jnp.asarray(depth, jnp.float32),
-                                     jnp.asarray(invK, jnp.float32))
-  np.testing.assert_allclose(got, np.asarray(shared), atol=2e-5)
   # Away from the 2 + 1 pixel border the blurred plane is still (almost) the plane.
   inner = got[3:-3, 3:-3]
   cos = inner @ n

@@ -6,7 +6,7 @@ import jax.numpy as jnp
 import pytest
 from safetensors.numpy import load_file
 
-from drivemvs_jax.geometry import depth_bins, normals
+from drivemvs_jax.geometry import depth_bins, filters, normals
 
 
 def test_linear_ramp_is_torch_linspace():
@@ -80,17 +80,17 @@ def test_normals_of_tilted_plane_match_analytic_normal():
 def test_blur_and_sobel_against_numpy():
   rng = np.random.default_rng(0)
   x = rng.normal(size=(7, 9))
-  k = normals.gaussian_kernel1d(5, 2.0).astype(np.float64)
+  k = filters.gaussian_kernel1d(5, 2.0).astype(np.float64)
   xp = np.pad(x, 2, mode="reflect")
   ref = np.zeros_like(x)
   for i in range(5):
     for j in range(5):
       ref += k[i] * k[j] * xp[i:i + 7, j:j + 9]
-  np.testing.assert_allclose(normals.gaussian_blur(jnp.asarray(x, jnp.float32)), ref, atol=1e-5)
+  np.testing.assert_allclose(filters.gaussian_blur(jnp.asarray(x, jnp.float32)), ref, atol=1e-5)
   xe = np.pad(x, 1, mode="edge")
   sob = np.array([[-1, 0, 1], [-2, 0, 2], [-1, 0, 1]]) / 8.0
   ref_dx = sum(sob[i, j] * xe[i:i + 7, j:j + 9] for i in range(3) for j in range(3))
   ref_dy = sum(sob.T[i, j] * xe[i:i + 7, j:j + 9] for i in range(3) for j in range(3))
-  dx, dy = normals.sobel(jnp.asarray(x, jnp.float32))
+  dx, dy = filters.sobel(jnp.asarray(x, jnp.float32))
   np.testing.assert_allclose(dx, ref_dx, atol=1e-5)
   np.testing.assert_allclose(dy, ref_dy, atol=1e-5)
