@@ -11,7 +11,7 @@ the reference test vectors: ViT width 40, 4 heads, DPT 16/[16,24,32,48], 32 plan
 plus `steps=N`, `batch=B`.
 """
 
-from drivemvs_jax.config_lib import base_config, parse_arg
+from drivemvs_jax.config_lib import ablation_config, base_config, parse_arg
 from drivemvs_jax.models import variants
 
 
@@ -22,11 +22,11 @@ def get_config(arg=None):
                          batch_size=args.batch or 6, num_steps=args.steps or 240_000)
     config.data.sources.synthetic.image_hw = (480, 640)
   elif args.size == "tiny":
-    config = base_config(variant="tiny", image_hw=(128, 160), frames=2, sources=2,
-                         batch_size=args.batch or 2, num_steps=args.steps or 2000)
-    config.model = variants._mvsanywhere_switches(config.model)  # pylint: disable=protected-access
-    config.data.sources.synthetic.image_hw = (128, 160)
-    config.train.checkpoint_every = 200
+    # configs/tiny.py with every DriveMVS branch switched off: the same widths, data,
+    # schedules and budget, so that the two are compared like for like.
+    tiny_args = f"steps={args.steps or 2000},batch={args.batch or 2}"
+    config = ablation_config(
+        tiny_args, lambda c: variants._mvsanywhere_switches(c.model))  # pylint: disable=protected-access
   elif args.size == "vectors":
     config = base_config(variant="vectors", image_hw=(96, 128), frames=1, sources=2,
                          batch_size=args.batch or 2, num_steps=args.steps or 1000)

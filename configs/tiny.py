@@ -5,7 +5,8 @@
 
 Same code as the paper model at CPU size: a 12-block ViT of width 96 for the mono encoder and
 the Triple-Cues Combiner, 32 depth planes, 128x160 images, clips of T=2 frames with N=2
-sources, batch 2. Arguments (`configs/tiny.py:steps=300,size=64x96`): `steps`, `size` (HxW,
+sources, batch 2, prompts synthesised from the GT with 8..64 beams (the benchmark uses 16).
+Arguments (`configs/tiny.py:steps=300,size=64x96`): `steps`, `size` (HxW,
 multiples of 16), `batch`.
 """
 
@@ -31,4 +32,22 @@ def get_config(arg=None):
                         boundaries=(max(1, round(0.8 * args.steps)),))
   sched.tcc.update(base_lr=2e-4, end_lr=2e-6, warmup_steps=20)
   sched.mono.update(base_lr=2e-4, end_lr=2e-6, warmup_steps=20)
+  # Prompts as the paper makes them for training sets without a usable sweep: virtual LiDAR
+  # from the dense GT with 8..64 beams, mounting jitter, noise, dropouts and flying points.
+  # The synthetic sweep itself always has 64 beams while the benchmark prompts with 16, so
+  # training on it would never show the model the sparsity it is evaluated at.
+  config.data.sources.synthetic.prompt = "synthesize"
+  # 32 scenes x 24 frames rendered once and kept in the frame cache (~0.3 GB at 128x160):
+  # after the first epoch the loader no longer competes with the train step for the CPU.
+  config.data.sources.synthetic.num_sequences = 32
+  config.data.frame_cache_size = 1024
+  # A run of a few hundred steps cannot afford to hide each cue half of the time (the paper's
+  # 0.5): the prompt branches start at zero and only learn from batches that carry prompts.
+  config.model.modality_dropout.update(metric=0.2, mono=0.2)
+  # The depth range the planes and the output sigmoid span comes from the prompts in
+  # training too (0.5 q02, 2 q98), the rule evaluation uses: the GT rule (min U[0.5,1),
+  # max U[1,2)) is dominated by the far background here (~400 m against ~100 m from the
+  # prompts), and a network that learnt depth relative to one range is miscalibrated on the
+  # other. Only ~2% of the GT pixels lie beyond the prompt range.
+  config.data.depth_range.train = "prompt"
   return config

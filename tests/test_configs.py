@@ -49,6 +49,20 @@ def test_ablations_flip_exactly_their_switch():
   assert load("configs/mvsanywhere.py", "size=tiny").model.cost_volume.pacv is False
 
 
+def test_mvsanywhere_tiny_is_tiny_without_the_drivemvs_branches():
+  """The same-budget baseline differs from configs/tiny.py only in the model switches."""
+  tiny = load("configs/tiny.py", "steps=500").to_dict()
+  mvsa = load("configs/mvsanywhere.py", "size=tiny,steps=500").to_dict()
+  assert {k for k in tiny if tiny[k] != mvsa[k]} == {"model"}
+  differs = {(k, kk) for k in tiny["model"] if isinstance(tiny["model"][k], dict)
+             for kk in tiny["model"][k] if tiny["model"][k][kk] != mvsa["model"][k][kk]}
+  assert differs == {("cost_volume", "pacv"), ("combiner", "mono_refine"),
+                     ("combiner", "metric"), ("prompt_encoder", "enabled"),
+                     ("decoder", "temporal"), ("decoder", "motion"),
+                     ("modality_dropout", "metric"), ("modality_dropout", "mono")}
+  assert mvsa["model"]["modality_dropout"] == {"metric": 0.0, "mono": 0.0}
+
+
 def test_short_runs_keep_the_schedule_shape():
   c = config_lib.base_config(variant="test", image_hw=(64, 96), frames=2, sources=2,
                              batch_size=2, num_steps=1000)
