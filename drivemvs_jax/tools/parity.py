@@ -24,8 +24,9 @@ and top-2 costs within 1e-4); `overall_mask` exactly; `depth_masked` where |sky 
 samples whose largest source translation is below 1 cm are "near-stationary" and get the
 looser tolerances (and up to 1 % of their `lowest_cost` pixels may change plane).
 
-The tests (tests/models/test_full_model.py, tests/tools/) import the helpers below, and the
-jitted forwards are cached per configuration, so the tool and the tests share compilations.
+The tests (tests/models/, tests/tools/) import the helpers below (`compare` / `assert_checks`
+and the per-set checkers), and the jitted forwards are cached per configuration, so the tool
+and the tests share compilations.
 """
 
 from __future__ import annotations
@@ -187,6 +188,16 @@ def format_table(title: str, checks: Sequence[Check]) -> str:
   lines.append(f"{len(checks) - n_fail}/{len(checks)} passed" + (
       f", {n_fail} FAILED" if n_fail else ""))
   return "\n".join(lines)
+
+
+def assert_checks(title: str, checks: Sequence[Check]) -> None:
+  """Raises AssertionError with the table of the failing rows (or if `checks` is empty)."""
+  if not checks:
+    raise AssertionError(f"{title}: nothing was compared")
+  bad = [c for c in checks if not c.passed]
+  if bad:
+    raise AssertionError(format_table(f"{title}: {len(bad)} of {len(checks)} checks failed",
+                                      bad))
 
 
 # ------------------------------------------------------------------------------------------

@@ -2,7 +2,7 @@
 
 Every `cost_volume_*.safetensors` in tests/data is checked (hidden variants use other sizes,
 near-static and exactly static poses); sizes, planes and views are read from the file.
-Tolerances and exclusions: vectors README §7.
+Tolerances and exclusions: vectors README §7, as `drivemvs_jax.tools.parity` applies them.
 """
 
 import functools
@@ -15,40 +15,23 @@ import pytest
 from drivemvs_jax.convert import common
 from drivemvs_jax.convert import mvsanywhere as convert_mvsa
 from drivemvs_jax.models import cost_volume as cv
+from drivemvs_jax.tools import parity as parity_tool
 
 DATA_DIR = pathlib.Path(__file__).resolve().parents[1] / "data"
-
-TOL = {  # name -> (atol, rtol)
-    "cost_volume": (2e-4, 1e-4),
-    "mlp_output": (2e-4, 1e-4),
-    "mlp_input": (1e-3, 1e-4),
-    "depth_planes": (0.0, 1e-6),
-    "pose_distance_raw": (1e-5, 1e-4),
-}
-NEAR_TIE = 1e-4
+TOL = parity_tool.TOL
+# Tighter than TOL["poses"]: the relative poses recomputed here from the file's own poses.
+REL_POSE_TOL = parity_tool.Tol(1e-6, 1e-5)
 
 
 def _vector_files():
   return sorted(DATA_DIR.glob("cost_volume_*.safetensors"))
 
 
-def _assert_close(name, got, want, atol, rtol, where=None):
-  got = np.asarray(got, np.float64)
-  want = np.asarray(want, np.float64)
-  assert got.shape == want.shape, f"{name}: shape {got.shape} != {want.shape}"
-  err = np.abs(got - want)
-  bad = err > atol + rtol * np.abs(want)
-  if where is not None:
-    bad &= where
-  assert not bad.any(), (f"{name}: {bad.sum()} of {bad.size} elements out of tolerance, "
-                         f"max abs err {err.max():.3g}")
-
-
 def module_args(inputs):
   """The reference call's inputs in this port's layout (channels-last, 3x3 K)."""
   b, n = inputs["src_feats"].shape[:2]
-  return (np.transpose(inputs["cur_feats"], (0, 2, 3, 1)),
-          np.transpose(inputs["src_feats"], (0, 1, 3, 4, 2)),
+  return (parity_tool.nchw_to_nhwc(inputs["cur_feats"]),
+          parity_tool.nchw_to_nhwc(inputs["src_feats"]),
           inputs["cur_invK_matching"][:, :3, :3],
           inputs["src_K_matching"][:, :, :3, :3],
           inputs["src_cam_T_cur_cam"],
@@ -76,32 +59,40 @@ def parity(request):
   return vf, args, variables, report, np.asarray(cost), jax.tree.map(np.asarray, aux)
 
 
+@pytest.fixture(scope="module")
+def checks(parity):
+  """The parity tool's rows for the file: outputs and one per intermediate."""
+  return parity_tool.cost_volume_checks(parity[0])
+
+
+def _rows(checks, names):
+  return [c for c in checks if c.name in names]
+
+
 def test_converter_uses_every_tensor(parity):
   report = parity[3]
   assert report.unused == [] and report.missing == []
 
 
-def test_cost_volume(parity):
-  vf, _, _, _, cost, _ = parity
-  _assert_close("cost_volume", np.transpose(cost, (0, 3, 1, 2)), vf.outputs["cost_volume"],
-                *TOL["cost_volume"])
+def test_cost_volume(checks):
+  parity_tool.assert_checks("cost_volume", _rows(checks, ["cost_volume"]))
 
 
-def test_depth_planes(parity):
-  vf, _, _, _, cost, aux = parity
-  want = vf.outputs["depth_planes"]  # (B, D, h, w), constant over pixels
-  got = np.broadcast_to(aux["depth_planes"][:, :, None, None], want.shape)
-  _assert_close("depth_planes", got, want, *TOL["depth_planes"])
+def test_depth_planes(checks):
+  # (B, D, h, w) in the file, constant over pixels.
+  parity_tool.assert_checks("depth_planes", _rows(checks, ["depth_planes"]))
 
 
 def test_lowest_cost_outside_near_ties(parity):
   vf, _, _, _, _, aux = parity
   ref_cost = np.sort(vf.outputs["cost_volume"], axis=1)
-  clear = (ref_cost[:, -1] - ref_cost[:, -2]) > NEAR_TIE
+  clear = (ref_cost[:, -1] - ref_cost[:, -2]) > parity_tool.NEAR_TIE
   assert clear.any()
-  # A plane depth: equal up to the planes' own tolerance (an ulp of the ramp).
-  _assert_close("lowest_cost", aux["lowest_cost"], vf.outputs["lowest_cost"], 0.0, 1e-6,
-                where=clear)
+  # A plane depth: equal up to the planes' own tolerance (an ulp of the ramp). Stricter than
+  # the parity tool's row: no plane may change, not even in a near-stationary sample.
+  check = parity_tool.compare("lowest_cost", aux["lowest_cost"], vf.outputs["lowest_cost"],
+                              TOL["depth_planes_set"], where=clear)
+  parity_tool.assert_checks("lowest_cost", [check])
 
 
 def test_overall_mask_exact(parity):
@@ -110,19 +101,12 @@ def test_overall_mask_exact(parity):
                                 vf.outputs["overall_mask"])
 
 
-def test_every_intermediate(parity):
-  vf, _, _, _, _, aux = parity
+def test_every_intermediate(parity, checks):
+  vf = parity[0]
   assert vf.intermediates
-  for name, want in vf.intermediates.items():
-    if name in ("mlp_input", "mlp_output"):
-      got = aux[name]
-      tol = TOL[name]
-    elif name.startswith("pose_distance_raw/"):
-      got = aux["pose_distance_raw"][name.split("/", 1)[1]]
-      tol = TOL["pose_distance_raw"]
-    else:
-      raise AssertionError(f"unknown intermediate '{name}' in {vf.metadata.get('set')}")
-    _assert_close(name, got, want, *tol)
+  rows = _rows(checks, vf.intermediates)  # the tool raises on an unknown intermediate
+  assert sorted(c.name for c in rows) == sorted(vf.intermediates)
+  parity_tool.assert_checks("intermediates", rows)
 
 
 def test_chunking_and_remat_do_not_change_the_result(parity):
@@ -204,21 +188,23 @@ def test_full_model_pass0_encoder_and_cost_volume(path):
   inp, inter = vf.inputs, vf.intermediates
   b, n = inp["src_images"].shape[:2]
   images = np.concatenate([inp["cur_image"][:, None], inp["src_images"]], axis=1)
-  images = np.transpose(images.reshape((b * (1 + n),) + images.shape[2:]), (0, 2, 3, 1))
+  images = parity_tool.nchw_to_nhwc(images.reshape((b * (1 + n),) + images.shape[2:]))
   enc_vars, report = convert_mvsa.convert_matching_encoder(vf.params, prefix="matching_model.")
   assert report.unused == []
   # The reference runs the encoder one image at a time; in eval mode that is the same maths.
   feats = np.asarray(jax.jit(me.MatchingEncoder().apply)(enc_vars, images))
   feats = feats.reshape((b, 1 + n) + feats.shape[1:])
-  _assert_close("matching_feats_cur", feats[:, 0],
-                np.transpose(inter["matching_feats_cur"], (0, 2, 3, 1)), 1e-4, 1e-4)
-  _assert_close("matching_feats_src", feats[:, 1:],
-                np.transpose(inter["matching_feats_src"], (0, 1, 3, 4, 2)), 1e-4, 1e-4)
+  checks = [parity_tool.compare(name, got, parity_tool.nchw_to_nhwc(inter[name]),
+                                TOL["matching_encoder"])
+            for name, got in (("matching_feats_cur", feats[:, 0]),
+                              ("matching_feats_src", feats[:, 1:]))]
 
   src_T_ref = np.einsum("bnij,bjk->bnik", inp["src_cam_T_world"], inp["cur_world_T_cam"])
   ref_T_src = np.einsum("bij,bnjk->bnik", inp["cur_cam_T_world"], inp["src_world_T_cam"])
-  _assert_close("src_cam_T_cur_cam", src_T_ref, inter["src_cam_T_cur_cam"], 1e-6, 1e-5)
-  _assert_close("cur_cam_T_src_cam", ref_T_src, inter["cur_cam_T_src_cam"], 1e-6, 1e-5)
+  checks.append(parity_tool.compare("src_cam_T_cur_cam", src_T_ref, inter["src_cam_T_cur_cam"],
+                                    REL_POSE_TOL))
+  checks.append(parity_tool.compare("cur_cam_T_src_cam", ref_T_src, inter["cur_cam_T_src_cam"],
+                                    REL_POSE_TOL))
   d = int(vf.params["cost_volume.linear_ramp_1d11"].size)
   cv_vars, _ = convert_mvsa.convert_cost_volume(vf.params, prefix="cost_volume.")
   model = cv.CostVolume(num_planes=d)
@@ -227,12 +213,15 @@ def test_full_model_pass0_encoder_and_cost_volume(path):
       inp["src_K_matching"][:, :, :3, :3], src_T_ref.astype(np.float32),
       ref_T_src.astype(np.float32), np.ones((b, n), bool),
       inter["pass0/min_depth"].reshape(b), inter["pass0/max_depth"].reshape(b))
-  # README §7: 1e-3, or 1e-2 for a near-stationary sample (largest baseline below 1 cm),
+  # README §7: atol 1e-3, or 1e-2 for a near-stationary sample (largest baseline below 1 cm),
   # whose reprojection is ill-conditioned even in the float32 reference.
   baseline = np.linalg.norm(ref_T_src[..., :3, 3], axis=-1).max(axis=1)  # [B]
-  atol = np.where(baseline < 0.01, 1e-2, 1e-3)[:, None, None, None]
-  _assert_close("pass0/cost_volume", np.transpose(np.asarray(cost), (0, 3, 1, 2)),
-                inter["pass0/cost_volume"], atol, 1e-3)
-  _assert_close("pass0/depth_planes", aux["depth_planes"], inter["pass0/depth_planes"], 0, 1e-6)
-  np.testing.assert_array_equal(np.asarray(aux["overall_mask"]).astype(np.float32),
-                                inter["pass0/overall_mask"])
+  checks.append(parity_tool.compare("pass0/cost_volume", np.transpose(cost, (0, 3, 1, 2)),
+                                    inter["pass0/cost_volume"], TOL["full_cost_volume"],
+                                    stationary=baseline < parity_tool.NEAR_STATIONARY_M))
+  checks.append(parity_tool.compare("pass0/depth_planes", aux["depth_planes"],
+                                    inter["pass0/depth_planes"], TOL["depth_planes_set"]))
+  checks.append(parity_tool.exact("pass0/overall_mask",
+                                  np.asarray(aux["overall_mask"]).astype(np.float32),
+                                  inter["pass0/overall_mask"]))
+  parity_tool.assert_checks(f"{path.stem}: encoder and pass-0 cost volume", checks)

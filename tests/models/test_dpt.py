@@ -1,6 +1,7 @@
 """MVSAnywhere DPT head parity with the reference vectors, converter and the temporal hook.
 
 The patch grid and widths come from each vector file (hidden variants run too when present).
+Outputs and intermediates are compared by `drivemvs_jax.tools.parity` (vectors README §7).
 """
 import pathlib
 import types
@@ -15,14 +16,10 @@ import pytest
 from drivemvs_jax.convert import common
 from drivemvs_jax.convert import vit_dpt
 from drivemvs_jax.models import dpt
+from drivemvs_jax.tools import parity
 
 DATA = pathlib.Path(__file__).resolve().parents[1] / "data"
 DPT_FILES = sorted(DATA.glob("dpt_head_*.safetensors"))
-TOL = dict(atol=2e-4, rtol=1e-4)  # vectors README §7: dpt_head outputs and intermediates
-
-
-def _nhwc(a):
-  return np.transpose(a, (0, 2, 3, 1))
 
 
 def _head(config, **kw):
@@ -49,15 +46,17 @@ def head(request):
                                aux=aux, feats=feats, patch_hw=patch_hw)
 
 
-def test_dpt_outputs_match_reference(head):
-  for i in range(4):
-    ref = head.vf.outputs[f"log_depth_pred_s{i}_b1hw"][:, 0]
-    got = np.asarray(head.out["depth_logits"][i])
-    assert got.shape == ref.shape
-    np.testing.assert_allclose(got, ref, err_msg=f"depth s{i}", **TOL)
-    ref = head.vf.outputs[f"sky_pred_s{i}_b1hw"][:, 0]
-    np.testing.assert_allclose(np.asarray(head.out["sky_logits"][i]), ref, err_msg=f"sky s{i}",
-                               **TOL)
+@pytest.fixture(scope="module")
+def checks(head):
+  """The parity tool's rows for the file: depth / sky logits and one per intermediate."""
+  return parity.dpt_head_checks(head.vf)
+
+
+def test_dpt_outputs_match_reference(checks):
+  names = [f"{kind}_s{i}_b1hw" for i in range(4) for kind in ("log_depth_pred", "sky_pred")]
+  rows = [c for c in checks if c.name in names]
+  assert sorted(c.name for c in rows) == sorted(names)
+  parity.assert_checks("dpt outputs", rows)
 
 
 def test_dpt_output_sizes_follow_patch_grid(head):
@@ -66,14 +65,12 @@ def test_dpt_output_sizes_follow_patch_grid(head):
   assert sizes == [(16 * ph, 16 * pw), (4 * ph, 4 * pw), (ph, pw), (ph // 4, pw // 4)]
 
 
-def test_dpt_intermediates_match_reference(head):
+def test_dpt_intermediates_match_reference(head, checks):
   names = sorted(head.vf.intermediates)
   assert any(n.startswith("layer_1") for n in names)  # ConvTranspose orientation pin
-  for name in names:
-    ref = _nhwc(head.vf.intermediates[name])
-    key = name.replace("__sample0", "")  # stored for batch element 0 only
-    got = np.asarray(head.aux[key])[:ref.shape[0]]
-    np.testing.assert_allclose(got, ref, err_msg=name, **TOL)
+  rows = [c for c in checks if c.name in head.vf.intermediates]  # `__sampleN`: element N only
+  assert sorted(c.name for c in rows) == names
+  parity.assert_checks("dpt intermediates", rows)
 
 
 def test_dpt_converter_report(head):

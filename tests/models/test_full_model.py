@@ -24,10 +24,6 @@ DATA = pathlib.Path(__file__).resolve().parents[1] / "data"
 FULL_FILES = sorted(DATA.glob("full_model_*.safetensors"))
 
 
-def _failures(checks):
-  return [c for c in checks if not c.passed]
-
-
 @pytest.fixture(scope="module", params=FULL_FILES, ids=lambda p: p.stem)
 def mvsa_run(request):
   vf = common.load_vector_file(request.param)
@@ -43,8 +39,7 @@ def test_every_output_and_intermediate_matches(mvsa_run):
                "outputs/depth_masked_pred_s3_b1hw", "outputs/log_depth_pred_s2_b1hw",
                "outputs/sky_pred_s1_b1hw", "pass1/min_depth", "pass0/max_depth"):
     assert must in names
-  bad = _failures(checks)
-  assert not bad, parity.format_table("failures", bad)
+  parity.assert_checks("full model", checks)
 
 
 def test_sizes_come_from_the_file(mvsa_run):
@@ -201,5 +196,5 @@ def test_zero_init_drivemvs_reproduces_mvsanywhere(drivemvs_converted, prompts):
   if prompts == "random":
     assert run.batch["prompt"].max() > 0
     assert run.out["aux"]["metric_valid"].any()
-  bad = _failures(parity.full_model_checks(run))
-  assert not bad, parity.format_table(f"failures (prompts={prompts})", bad)
+  parity.assert_checks(f"DriveMVS at zero init (prompts={prompts})",
+                       parity.full_model_checks(run))

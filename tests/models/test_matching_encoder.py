@@ -1,7 +1,8 @@
 """Matching encoder: parity with MVSAnywhere's PyTorch vectors, converter, numerics traps.
 
 Every `matching_encoder_*.safetensors` in tests/data is checked (the hidden variant uses
-other sizes); sizes are read from the file. Tolerances: vectors README §7 (atol + rtol |ref|).
+other sizes); sizes are read from the file. The output and every intermediate are compared by
+`drivemvs_jax.tools.parity` (vectors README §7 tolerances, atol + rtol |ref|).
 """
 
 import functools
@@ -15,41 +16,13 @@ import pytest
 from drivemvs_jax.convert import common
 from drivemvs_jax.convert import mvsanywhere as convert_mvsa
 from drivemvs_jax.models import matching_encoder as me
-
-ATOL, RTOL = 1e-4, 1e-4
-
-# Vector intermediate -> sown name. Names ending in __sample0 hold batch element 0 only.
-INTERMEDIATE_NAMES = {
-    "net.0_conv7x7_s2": "conv1_out",
-    "net.3.0_maxpool2x2_s1": "max_pool_out",
-    "net.3.1_blurpool_s2": "blur_pool_out",
-    "net.4.0_basicblock": "layer1_0_out",
-    "net.4.1_basicblock": "layer1_1_out",
-    "net.5_conv1x1": "head_conv1x1_out",
-    "net.6_instancenorm": "head_norm1_out",
-    "net.8_conv3x3_replicate": "head_conv3x3_out",
-}
-
+from drivemvs_jax.tools import parity as parity_tool
 
 DATA_DIR = pathlib.Path(__file__).resolve().parents[1] / "data"
 
 
 def _vector_files():
   return sorted(DATA_DIR.glob("matching_encoder_*.safetensors"))
-
-
-def _nchw_to_nhwc(x):
-  return np.transpose(x, (0, 2, 3, 1))
-
-
-def _assert_close(name, got, want, atol=ATOL, rtol=RTOL):
-  got = np.asarray(got, np.float64)
-  want = np.asarray(want, np.float64)
-  assert got.shape == want.shape, f"{name}: shape {got.shape} != {want.shape}"
-  err = np.abs(got - want)
-  bad = err > atol + rtol * np.abs(want)
-  assert not bad.any(), (f"{name}: {bad.sum()} of {bad.size} elements out of tolerance, "
-                         f"max abs err {err.max():.3g}")
 
 
 @functools.lru_cache(maxsize=None)
@@ -62,7 +35,7 @@ def _apply_fn(train: bool):
 @functools.lru_cache(maxsize=None)
 def _converted(path):
   vf = common.load_vector_file(path)
-  image = _nchw_to_nhwc(vf.inputs["image"])
+  image = parity_tool.nchw_to_nhwc(vf.inputs["image"])
   template = jax.eval_shape(me.MatchingEncoder().init, jax.random.key(0), image)
   variables, report = convert_mvsa.convert_matching_encoder(vf.params, template=template)
   return vf, image, variables, report
@@ -76,28 +49,29 @@ def parity(request):
   return vf, image, variables, report, np.asarray(features), inter
 
 
+@pytest.fixture(scope="module")
+def checks(parity):
+  """The parity tool's rows for the file: `features` and one per intermediate."""
+  return parity_tool.matching_encoder_checks(parity[0])
+
+
 def test_converter_uses_every_tensor(parity):
   _, _, _, report, _, _ = parity
   assert report.unused == [] and report.missing == []
 
 
-def test_output_features(parity):
-  vf, image, _, _, features, _ = parity
-  want = _nchw_to_nhwc(vf.outputs["features"])
-  assert want.shape[1:3] == me.output_hw(*image.shape[1:3])
-  _assert_close("features", features, want)
+def test_output_features(parity, checks):
+  vf, image, _, _, _, _ = parity
+  assert vf.outputs["features"].shape[2:] == me.output_hw(*image.shape[1:3])
+  parity_tool.assert_checks("features", [c for c in checks if c.name == "features"])
 
 
-def test_every_intermediate(parity):
-  vf, _, _, _, _, inter = parity
+def test_every_intermediate(parity, checks):
+  vf = parity[0]
   assert vf.intermediates, "vector file holds no intermediates"
-  for name, want in vf.intermediates.items():
-    base, _, sample = name.partition("__sample")
-    assert base in INTERMEDIATE_NAMES, f"unknown intermediate '{name}' in the vector file"
-    got = inter[INTERMEDIATE_NAMES[base]]
-    if sample:
-      got = got[int(sample):int(sample) + 1]
-    _assert_close(name, got, _nchw_to_nhwc(want))
+  rows = [c for c in checks if c.name in vf.intermediates]
+  assert sorted(c.name for c in rows) == sorted(vf.intermediates)
+  parity_tool.assert_checks("intermediates", rows)
 
 
 @pytest.mark.parametrize("hw", [(64, 96), (50, 70), (47, 61), (45, 66), (33, 35)])

@@ -3,7 +3,8 @@
 Sizes (image, patch grid, widths, layer list) are read from each vector file, so the hidden
 variants (`*_hidden.safetensors`, other sizes) run through the same tests when present. The
 parity tests run with the blocks unrolled (`blocks_{i}`) and under `nn.scan` (`scan`: params
-stacked as `blocks_scan_0_{depth-1}`, converted into that layout from the template).
+stacked as `blocks_scan_0_{depth-1}`, converted into that layout from the template), and
+are compared with `drivemvs_jax.tools.parity` (vectors README §7 tolerances).
 """
 import pathlib
 import types
@@ -16,16 +17,12 @@ import pytest
 from drivemvs_jax.convert import common
 from drivemvs_jax.convert import vit_dpt
 from drivemvs_jax.models import vit
+from drivemvs_jax.tools import parity
 
 DATA = pathlib.Path(__file__).resolve().parents[1] / "data"
 DINO_FILES = sorted(DATA.glob("dinov2_*.safetensors"))
 FULL_FILES = sorted(DATA.glob("full_model_*.safetensors"))
-TOL = dict(atol=5e-4, rtol=1e-4)  # vectors README §7: dinov2 tokens, cls, block outputs
-FULL_TOL = dict(atol=1e-3, rtol=1e-3)  # full_model: mono / CV tokens
-
-
-def _nhwc(a):
-  return np.transpose(a, (0, 2, 3, 1))
+TOL = parity.TOL["dinov2"]  # tokens, cls, patch embedding, block inputs / outputs
 
 
 def _mono_encoder(config, scan_blocks=False):
@@ -44,7 +41,7 @@ def dino(request):
   path, scan = request.param
   vf = common.load_vector_file(path)
   model = _mono_encoder(vf.metadata["config"], scan)
-  images = _nhwc(vf.inputs["image"])
+  images = parity.nchw_to_nhwc(vf.inputs["image"])
   template = jax.eval_shape(model.init, jax.random.key(0), images)
   params, report = vit_dpt.convert_mono_encoder(vf.params, template=template)
   feats, aux = jax.jit(lambda p, x: model.apply({"params": p}, x))(params, images)
@@ -63,29 +60,36 @@ def test_params_are_in_the_template_layout(dino):
     assert blocks == {f"blocks_{i}" for i in range(depth)}
 
 
+def _token_checks(feats, ref, layers, prefix, tol):
+  """One row per patch / cls output of `feats` against `ref[prefix + "layerNN/..."]`."""
+  checks = []
+  for (patch, cls), i in zip(feats, layers):
+    for kind, got in (("patch_tokens", patch), ("cls_token", cls)):
+      name = f"{prefix}layer{i:02d}/{kind}"
+      checks.append(parity.compare(name, got, ref[name], tol))
+  return checks
+
+
 def test_dinov2_outputs_match_reference(dino):
   idx = dino.vf.metadata["config"]["mono_intermediate_layers"]
   assert len(dino.feats) == len(idx)
-  for (patch, cls), i in zip(dino.feats, idx):
-    np.testing.assert_allclose(np.asarray(patch), dino.vf.outputs[f"layer{i:02d}/patch_tokens"],
-                               err_msg=f"layer{i:02d} patch", **TOL)
-    np.testing.assert_allclose(np.asarray(cls), dino.vf.outputs[f"layer{i:02d}/cls_token"],
-                               err_msg=f"layer{i:02d} cls", **TOL)
+  checks = _token_checks(dino.feats, dino.vf.outputs, idx, "", TOL)
+  parity.assert_checks("dinov2 outputs", checks)
 
 
 def test_dinov2_intermediates_match_reference(dino):
   ref = dino.vf.intermediates
   aux = dino.aux
-  np.testing.assert_allclose(np.asarray(aux["resized_image"]), _nhwc(ref["resized_image"]),
-                             atol=1e-5, rtol=1e-5)
-  np.testing.assert_allclose(np.asarray(aux["pos_embed_interpolated"]),
-                             ref["pos_embed_interpolated"], atol=1e-5, rtol=1e-5)
-  np.testing.assert_allclose(np.asarray(aux["patch_embed"]), ref["patch_embed"], **TOL)
-  np.testing.assert_allclose(np.asarray(aux["block_input_0"]), ref["block_input_0"], **TOL)
+  resize = parity.TOL["dinov2_resize"]
+  checks = [parity.compare("resized_image", aux["resized_image"],
+                           parity.nchw_to_nhwc(ref["resized_image"]), resize),
+            parity.compare("pos_embed_interpolated", aux["pos_embed_interpolated"],
+                           ref["pos_embed_interpolated"], resize)]
   blocks = sorted(k for k in ref if k.startswith("block_output_"))
   assert len(blocks) == dino.vf.metadata["config"]["vit"]["depth"]
-  for k in blocks:
-    np.testing.assert_allclose(np.asarray(aux[k]), ref[k], err_msg=k, **TOL)
+  for k in ["patch_embed", "block_input_0"] + blocks:
+    checks.append(parity.compare(k, aux[k], ref[k], TOL))
+  parity.assert_checks("dinov2 intermediates", checks)
 
 
 def test_dinov2_patch_grid_is_h_over_16(dino):
@@ -201,15 +205,14 @@ def test_mono_encoder_in_full_model(path, scan):
   vf = common.load_vector_file(path)
   config = vf.metadata["config"]
   model = _mono_encoder(config, scan)
-  images = _nhwc(vf.inputs["cur_image"])
+  images = parity.nchw_to_nhwc(vf.inputs["cur_image"])
   template = jax.eval_shape(model.init, jax.random.key(0), images)
   sd = {k: v for k, v in vf.params.items() if k.startswith("encoder.")}
   params, report = vit_dpt.convert_mono_encoder(sd, template=template)
   assert report.unused == []
   feats, _ = jax.jit(lambda p, x: model.apply({"params": p}, x))(params, images)
-  for (patch, cls), i in zip(feats, config["mono_intermediate_layers"]):
-    ref = vf.intermediates
-    np.testing.assert_allclose(np.asarray(patch), ref[f"mono_feats/layer{i:02d}/patch_tokens"],
-                               err_msg=f"layer{i:02d}", **FULL_TOL)
-    np.testing.assert_allclose(np.asarray(cls), ref[f"mono_feats/layer{i:02d}/cls_token"],
-                               err_msg=f"layer{i:02d} cls", **FULL_TOL)
+  layers = config["mono_intermediate_layers"]
+  assert len(feats) == len(layers)
+  # TOL["tokens"] without its near-stationary relaxation: the mono encoder sees one image.
+  checks = _token_checks(feats, vf.intermediates, layers, "mono_feats/", parity.TOL["tokens"])
+  parity.assert_checks(f"{path.stem} mono_feats", checks)

@@ -71,3 +71,15 @@ def test_compare_tolerance_and_exclusions():
                      stationary=np.array([True]))
   assert c.passed
   assert not parity.compare("x", np.array([np.nan]), np.array([1.0]), parity.Tol(1, 1)).passed
+
+
+def test_assert_checks_reports_the_failing_rows():
+  ref = np.ones((1, 3))
+  good = parity.compare("good", ref, ref, parity.TOL["dinov2"])
+  bad = parity.compare("bad", ref + 1e-2, ref, parity.TOL["dinov2"])
+  parity.assert_checks("ok", [good])
+  with pytest.raises(AssertionError, match=r"1 of 2 checks failed") as info:
+    parity.assert_checks("title", [good, bad])
+  assert "bad " in str(info.value) and "good " not in str(info.value)
+  with pytest.raises(AssertionError, match="nothing was compared"):
+    parity.assert_checks("empty", [])
