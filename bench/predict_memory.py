@@ -1,7 +1,7 @@
 """Peak RSS of `drivemvs_jax.predict` on 50 vs 200 frames of one clip: memory must stay flat.
 
   python -m bench.predict_memory [--clip DIR] [--size 48x64] [--baseline densify_nearest]
-                                 [--workdir RUN --config CFG]
+                                 [--workdir RUN [--config CFG]] [--keep DIR]
 
 Without --clip, a 200-frame synthetic clip is exported into a temporary folder first (about
 0.3-0.5 s per frame on CPU). Each run is a fresh subprocess that predicts the first N frames and
@@ -46,11 +46,15 @@ def main(argv: list[str] | None = None) -> int:
   parser.add_argument("--workdir", help="evaluate a training run instead of a baseline")
   parser.add_argument("--config", help="config file for --workdir")
   parser.add_argument("--frames", default="50,200")
+  parser.add_argument("--keep", help="folder to keep the exported clip and the predictions in "
+                      "(default: a temporary folder, removed)")
   args = parser.parse_args(argv)
   counts = [int(v) for v in args.frames.split(",")]
   extra = (["--workdir", args.workdir] + (["--config", args.config] if args.config else [])
            if args.workdir else ["--baseline", args.baseline])
-  with tempfile.TemporaryDirectory() as tmp:
+  with tempfile.TemporaryDirectory() as tmp_dir:
+    tmp = args.keep or tmp_dir
+    pathlib.Path(tmp).mkdir(parents=True, exist_ok=True)
     clip = args.clip
     if clip is None:
       from drivemvs_jax.data.synthetic import export  # pylint: disable=g-import-not-at-top

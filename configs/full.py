@@ -39,6 +39,9 @@ def get_config(arg=None):
     config.data.sources.synthetic.image_hw = (480, 640)
     config.data.sources.synthetic.num_sequences = 256
     config.data.sources.synthetic.num_frames = 40
+    # As for the paper's mixture: virtual 8-64 beam LiDAR from the dense GT (the world's own
+    # sweep always has 64 beams).
+    config.data.sources.synthetic.prompt = "synthesize"
   else:
     # Roots follow `--config.data_root` lazily (FieldReference), so one flag moves them all.
     config.data.sources = {}

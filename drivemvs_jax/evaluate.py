@@ -195,39 +195,48 @@ class ModelPredictor:
 
 
 def load_variables(workdir: str | os.PathLike, step: int | None = None):
-  """Model variables of a training run (the latest checkpoint, or `step`).
-
-  Delegates to `drivemvs_jax.train.checkpoint` (its `restore_variables(workdir, step=...)` or
-  `load_variables(workdir, step=...)`). Raises FileNotFoundError for a missing workdir and
-  NotImplementedError while the checkpoint module does not provide a restore function.
-  """
+  """Model variables of a training run (the latest checkpoint, or `step`)."""
   workdir = pathlib.Path(workdir)
   if not workdir.is_dir():
     raise FileNotFoundError(f"--workdir {workdir}: not a directory (expected a training run)")
-  try:
-    from drivemvs_jax.train import checkpoint  # pylint: disable=g-import-not-at-top
-  except ImportError as e:
-    raise NotImplementedError(
-        f"loading a checkpoint from {workdir} needs drivemvs_jax/train/checkpoint.py, which "
-        "does not exist yet; evaluate baselines with --baseline instead") from e
-  for fn_name in ("restore_variables", "load_variables"):
-    fn = getattr(checkpoint, fn_name, None)
-    if callable(fn):
-      return fn(str(workdir), step=step)
-  raise NotImplementedError(
-      "drivemvs_jax.train.checkpoint has no restore_variables(workdir, step=None) -> variables; "
-      f"cannot load {workdir}")
+  from drivemvs_jax.train import checkpoint  # pylint: disable=g-import-not-at-top
+  return checkpoint.restore_variables(str(workdir), step=step)
+
+
+def run_model_config(workdir: str | os.PathLike, config: ml_collections.ConfigDict
+                     ) -> ml_collections.ConfigDict:
+  """The model config a run trained with: `W/config.json`'s `model`, else `config.model`.
+
+  So that one evaluation can compare runs of different configs (e.g. configs/tiny.py and
+  configs/mvsanywhere.py:size=tiny) under one `--config` (which then sets only the data and
+  the evaluation).
+  """
+  path = pathlib.Path(workdir) / "config.json"
+  if path.is_file():
+    try:
+      raw = json.loads(path.read_text())
+    except json.JSONDecodeError as e:
+      raise ValueError(f"{path}: not valid JSON ({e})") from e
+    if not isinstance(raw, dict) or not isinstance(raw.get("model"), dict):
+      raise KeyError(f"{path}: expected a training config with a 'model' section")
+    return ml_collections.ConfigDict(raw["model"])
+  if "model" not in config:
+    raise KeyError(f"--workdir {workdir}: no config.json and config.model is missing: "
+                   "evaluating a run needs its model config")
+  return config.model
 
 
 def build_model_predictor(workdir: str | os.PathLike, config: ml_collections.ConfigDict,
                           step: int | None = None, name: str | None = None) -> ModelPredictor:
-  """`ModelPredictor` of the model in `config.model` with the variables of `workdir`."""
+  """`ModelPredictor` of a run's model (`run_model_config`) with the variables of `workdir`."""
   if not pathlib.Path(workdir).is_dir():
     raise FileNotFoundError(f"--workdir {workdir}: not a directory (expected a training run)")
-  if "model" not in config:
-    raise KeyError("config.model is missing: evaluating a --workdir needs the model config")
   from drivemvs_jax.models import drivemvs  # pylint: disable=g-import-not-at-top
-  model = drivemvs.build_model(config.model)
+  model_config = run_model_config(workdir, config)
+  if "model" in config and (json.loads(model_config.to_json()) !=
+                            json.loads(config.model.to_json())):
+    _log.info("%s: using the run's own model config (config.json), not --config's", workdir)
+  model = drivemvs.build_model(model_config)
   variables = load_variables(workdir, step)
   name = name or pathlib.Path(workdir).resolve().name + (f"@{step}" if step is not None else "")
   return ModelPredictor(model, variables, config, name=name)
@@ -887,6 +896,6 @@ __all__ = [
     "BENCHMARK_SUITES", "DegradedLidarSequence", "ModelPredictor", "Predictor", "SUITES",
     "SWEEP_SUITES", "Setting", "blind_reference", "no_prompts", "build_model_predictor", "build_predictors",
     "comparison_table", "default_eval_config", "eval_config", "evaluate_setting",
-    "load_config_file", "load_variables", "main", "make_eval_step", "recompute_depth_range",
+    "load_config_file", "load_variables", "main", "run_model_config", "make_eval_step", "recompute_depth_range",
     "run_evaluation", "suite_settings", "with_defaults",
 ]

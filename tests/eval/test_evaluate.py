@@ -7,6 +7,7 @@ import json
 
 import cv2
 import jax
+import ml_collections
 import numpy as np
 import pytest
 
@@ -237,3 +238,64 @@ def test_missing_benchmark_data_names_what_is_missing(config, tmp_path):
     evaluate.suite_settings("beams:waymo", cfg)
   with pytest.raises(ValueError, match="expected one of"):
     evaluate.suite_settings("nonsense", cfg)
+
+
+@pytest.mark.slow
+def test_jitted_eval_step_of_the_tiny_model(config, tmp_path):
+  """configs/tiny.py's DriveMVS (randomly initialised) through the jitted eval step on a clip.
+
+  One compilation serves the suite: a batch of one clip is padded to the first batch's size
+  and gives the same depth as that clip inside the full batch; depths lie in each clip's
+  range; run_evaluation scores every frame of the clip with finite metrics.
+  """
+  import pathlib  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.models import drivemvs  # pylint: disable=g-import-not-at-top
+  root = pathlib.Path(__file__).resolve().parents[2]
+  tiny = evaluate.load_config_file(f"{root / 'configs' / 'tiny.py'}:size=64x96")
+  assert tuple(tiny.data.image_hw) == ef.CLIP_HW and tiny.model.mono.embed_dim == 96
+  cfg = config.copy_and_resolve_references()
+  cfg.model = tiny.model
+  cfg.eval.num_pictures = 0
+  model = drivemvs.build_model(tiny.model)
+  example = drivemvs.example_batch(tiny.model, batch_size=2, frames=2, views=3,
+                                   image_hw=ef.CLIP_HW)
+  variables = drivemvs.init_variables(model, example, jax.random.key(0))
+  predictor = evaluate.ModelPredictor(model, variables, cfg, name="tiny")
+
+  setting = evaluate.suite_settings("clips", cfg)[0]
+  arrays, _ = pipeline.split_batch(pipeline.make_dataset(setting.data_config, "eval",
+                                                         seed=0)[0])
+  depth = predictor.predict(arrays)["depth"]
+  assert depth.shape == (2, 2) + ef.CLIP_HW and np.all(np.isfinite(depth))
+  one = predictor.predict({k: v[1:] for k, v in arrays.items()})["depth"]
+  np.testing.assert_allclose(one, depth[1:], rtol=1e-5)
+  lo, hi = arrays["depth_range"][:, 0], arrays["depth_range"][:, 1]
+  assert np.all(depth >= lo[:, None, None, None] * (1 - 1e-5))
+  assert np.all(depth <= hi[:, None, None, None] * (1 + 1e-5))
+
+  res = evaluate.run_evaluation({"tiny": predictor}, ["clips"], cfg, tmp_path, progress=False,
+                                print_table=False)
+  m = res["clips"]
+  assert m["frames"] == ef.CLIP_FRAMES
+  assert all(np.isfinite(m[k]) for k in ("MAE", "AbsRel", "tau", "TAE"))
+  assert predictor._step._cache_size() == 1
+
+
+def test_a_run_is_evaluated_with_its_own_model_config(tmp_path):
+  """`--workdir` of another config (e.g. mvsanywhere) builds the model the run trained."""
+  cfg = evaluate.with_defaults(None)
+  cfg.model = ml_collections.ConfigDict({"num_planes": 32})
+  run = tmp_path / "run"
+  run.mkdir()
+  assert evaluate.run_model_config(run, cfg).num_planes == 32  # no config.json: --config's
+  (run / "config.json").write_text(json.dumps({"model": {"num_planes": 16}, "data": {}}))
+  assert evaluate.run_model_config(run, cfg).num_planes == 16
+  (run / "config.json").write_text(json.dumps({"data": {}}))
+  with pytest.raises(KeyError, match="config.json.*'model'"):
+    evaluate.run_model_config(run, cfg)
+  (run / "config.json").write_text("{not json")
+  with pytest.raises(ValueError, match="config.json: not valid JSON"):
+    evaluate.run_model_config(run, cfg)
+  (run / "config.json").unlink()
+  with pytest.raises(KeyError, match="no config.json and config.model is missing"):
+    evaluate.run_model_config(run, evaluate.with_defaults(None))
