@@ -24,7 +24,7 @@ import multihost
 from drivemvs_jax.train import checkpoint, loop
 
 pytestmark = pytest.mark.slow
-STEPS = 6
+STEPS = 10
 CONFIG = str(pathlib.Path(loop_test_config.__file__))
 REQUIRED = ("step", "loss", "depth", "grad", "normals", "temporal", "sky", "l2_grads",
             "lr/matching", "lr/tcc", "lr/mono")
@@ -58,7 +58,7 @@ def cache_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def run_a(tmp_path_factory, cache_dir):
-  """1 device, 6 steps from scratch, uninterrupted."""
+  """1 device, 10 steps from scratch, uninterrupted."""
   work = tmp_path_factory.mktemp("run_a")
   logs = _run_subprocess(work, {"train.compilation_cache_dir": cache_dir})
   return work, logs
@@ -80,8 +80,8 @@ def test_run_writes_everything(run_a):
   assert all(k in evals[0] for k in ("eval/mae", "eval/abs_rel", "eval/tau"))
   assert (work / "pictures" / f"step_{STEPS:06d}_0.png").stat().st_size > 0
   steps = sorted(int(p.name) for p in (work / "checkpoints").iterdir() if p.name.isdigit())
-  assert steps == [2, 4, 6]
-  assert (work / "checkpoints" / "6" / "data" / "process_0-of-1.json").exists()
+  assert steps == [2, 4, 6, 8, 10]
+  assert (work / "checkpoints" / str(STEPS) / "data" / "process_0-of-1.json").exists()
 
 
 def test_second_invocation_resumes(run_a, tmp_path, cache_dir):
@@ -98,29 +98,40 @@ def test_second_invocation_resumes(run_a, tmp_path, cache_dir):
   assert (work / "checkpoints" / str(STEPS + 2)).is_dir()
 
 
-def test_exact_resume_after_sigkill(run_a, tmp_path, cache_dir):
-  work_a, _ = run_a
-  work = tmp_path / "killed"
-  overrides = json.dumps({"train.compilation_cache_dir": cache_dir})
-  env = multihost.worker_env(devices=1)
-  proc = multihost.popen(["loop", CONFIG, str(work), overrides], env)
-  kill_after = random.randint(2, STEPS - 1)
+def _kill_at(work, overrides, step, delay):
+  """Starts the run in `work`, SIGKILLs it `delay` s after it logs `step`; returns its log."""
+  proc = multihost.popen(["loop", CONFIG, str(work), overrides], multihost.worker_env(devices=1))
   seen = []
   for line in proc.stdout:
     seen.append(line)
     m = re.search(r"step (\d+)/%d" % STEPS, line)
-    if m and int(m.group(1)) >= kill_after:
+    if m and int(m.group(1)) >= step:
       break
-  time.sleep(random.uniform(0.0, 1.0))
+  time.sleep(delay)
   proc.send_signal(signal.SIGKILL)
   proc.wait()
-  assert any(f"step {kill_after}/" in l for l in seen), "".join(seen[-20:])
+  assert any(f"step {step}/" in l for l in seen), "".join(seen[-20:])
+  return seen
+
+
+def test_exact_resume_after_sigkill(run_a, tmp_path, cache_dir):
+  """Killed twice, first while the step-k checkpoint is being written (the loop logs step k
+  and then saves it asynchronously), then at a random moment of a later step; the third
+  invocation finishes. Losses of every step and the final parameters equal run A's bits."""
+  work_a, _ = run_a
+  work = tmp_path / "killed"
+  overrides = json.dumps({"train.compilation_cache_dir": cache_dir})
+  save_step = random.choice([2, 4])
+  _kill_at(work, overrides, save_step, random.uniform(0.0, 0.05))
+  later = random.randint(save_step + 2, STEPS - 1)
+  log = _kill_at(work, overrides, later, random.uniform(0.0, 1.0))
+  assert any("resumed from" in l for l in log) or save_step == 2, "".join(log[-20:])
   _run_subprocess(work, {"train.compilation_cache_dir": cache_dir})
   train_k, _ = _metrics(work)
   train_a, _ = _metrics(work_a)
   assert sorted(train_k) == sorted(train_a)
   for s in train_a:
-    assert train_k[s]["loss"] == train_a[s]["loss"], (s, kill_after)
+    assert train_k[s]["loss"] == train_a[s]["loss"], (s, save_step, later)
   pa, pk = _final_params(work_a, STEPS), _final_params(work, STEPS)
   assert sorted(pa) == sorted(pk) and len(pa) > 100
   for key in pa:
