@@ -1,6 +1,6 @@
 """Speed, memory and scaling of DriveMVS: one command, one table (`python -m bench`).
 
-  python -m bench --quick --json OUT.json     # ~2 minutes on a CPU: the headline rows
+  python -m bench --quick --json OUT.json     # ~7 minutes on a 2-core CPU: the headline rows
   python -m bench --json OUT.json             # everything below
   python -m bench --only forward,memory       # a subset
 
@@ -118,22 +118,51 @@ def forward_row(variant: str, image_hw, sources: int, frames: int, dtype: str,
   return row
 
 
-def train_row(config_name: str, batch_size: int, repeats: int) -> dict[str, Any]:
-  """Compiled memory and examples/s of one optimizer step of a config file."""
+def _train_step_parts(config, batch: dict[str, np.ndarray]):
+  """The training loop's jitted step, sharded state and batch for `config` (train/loop.py's
+  construction without data, checkpoints or logging): (step, state, device batch, mesh)."""
+  import flax.linen as nn  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.models import drivemvs  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.train import optim  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.train import sharding as sharding_lib  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.train import state as state_lib  # pylint: disable=g-import-not-at-top
   from drivemvs_jax.train import step as step_lib  # pylint: disable=g-import-not-at-top
+  mesh = sharding_lib.make_mesh(config.mesh)
+  rules = sharding_lib.normalize_rules(config.get("sharding_rules"))
+  model = drivemvs.build_model(config.model)
+  one = {k: v[:1] for k, v in batch.items()}
+  model_init = lambda rng: drivemvs.init_variables(model, one, rng)
+  rng = jax.random.PRNGKey(0)
+  boxed = jax.eval_shape(model_init, rng)
+  tx, lr_fns = optim.build_optimizer(config.optim, nn.meta.unbox(boxed["params"]),
+                                     total_steps=int(config.train.num_steps))
+  abstract, names = state_lib.abstract_train_state(model_init, tx, rng, abstract_variables=boxed)
+  shardings = sharding_lib.state_shardings(abstract, mesh, rules, param_names=names)
+  init = jax.jit(lambda r: state_lib.init_state(model_init(r), tx, r),
+                 in_shardings=sharding_lib.replicated(mesh), out_shardings=shardings)
+  step = sharding_lib.jit_train_step(
+      step_lib.make_train_step(step_lib.model_loss_fn(model, config.loss), tx, lr_fns),
+      shardings, mesh)
+  return step, init(rng), sharding_lib.shard_batch(batch, mesh), mesh
+
+
+def train_row(config_name: str, batch_size: int, repeats: int) -> dict[str, Any]:
+  """Compiled memory and examples/s of one optimizer step of a config file (the training
+  loop's step and shardings, on every visible device)."""
   config = _load_config(config_name)
   config.train.batch_size = batch_size
   h, w = config.data.image_hw
   batch = synthetic_batch((h, w), config.data.frames_per_clip, config.data.num_sources,
                           batch=batch_size)
-  fns = step_lib.make_benchmark_step(config, batch)
-  compiled, compile_s = common.compile_fn(fns.step, fns.abstract_state, fns.abstract_batch,
-                                          donate_argnums=0)
+  step, state, device_batch, mesh = _train_step_parts(config, batch)
+  start = time.perf_counter()
+  compiled = step.lower(state, device_batch).compile()
+  compile_s = time.perf_counter() - start
   row = {"config": config_name, "batch": batch_size, "compile_s": compile_s,
-         "gflop": common.flops(compiled) / 1e9, **common.memory(compiled)}
-  state = fns.init_state()
-  for _ in range(1):
-    state, _ = compiled(state, batch)
+         "mesh": dict(mesh.shape), "gflop": common.flops(compiled) / 1e9,
+         **common.memory(compiled)}
+  batch = device_batch
+  state, _ = compiled(state, batch)
   times = []
   for _ in range(repeats):
     start = time.perf_counter()
@@ -248,7 +277,7 @@ def print_table(results: dict[str, Any]) -> None:
 def main(argv=None) -> int:
   parser = argparse.ArgumentParser(prog="python -m bench", description=__doc__,
                                    formatter_class=argparse.RawDescriptionHelpFormatter)
-  parser.add_argument("--quick", action="store_true", help="headline rows only (~2 min CPU)")
+  parser.add_argument("--quick", action="store_true", help="headline rows only (~7 min on 2 CPU cores)")
   parser.add_argument("--json", default="", help="write the results here ('-' = stdout)")
   parser.add_argument("--only", default="", help="comma list of: peak,forward,memory,train,"
                       "data,sharded")
