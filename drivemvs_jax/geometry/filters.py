@@ -19,8 +19,6 @@ Array = Any
 BORDERS = ("zeros", "replicate", "reflect")
 
 
-
-
 def _sobel_kernels() -> np.ndarray:
   """kornia's normalised Sobel pair as `[3, 3, 2]` (d/dx, d/dy), cross-correlation taps / 8."""
   d_dx = np.array([[-1, 0, 1], [-2, 0, 2], [-1, 0, 1]], np.float32) / 8.0
