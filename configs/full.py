@@ -17,7 +17,7 @@ truth (virtual LiDAR, 8-64 beams).
 Arguments: `synthetic` (the same model and recipe on the built-in synthetic world: no
 download), `steps=N`, `batch=B`, `sources=N` (source views per frame, 2..7), `frames=T`.
 On a CPU the train step at T=4, batch 1 needs ~67 GB (XLA CPU buffer assignment);
-`configs/full.py:synthetic,batch=1,frames=1` needs 14.2 GB of temporaries.
+`configs/full.py:synthetic,batch=1,frames=1` runs (46 s/step, peak RSS 20.6 GB on 2 cores).
 """
 
 from drivemvs_jax.config_lib import base_config, parse_arg
