@@ -211,15 +211,13 @@ def run_model_config(workdir: str | os.PathLike, config: ml_collections.ConfigDi
   configs/mvsanywhere.py:size=tiny) under one `--config` (which then sets only the data and
   the evaluation).
   """
-  path = pathlib.Path(workdir) / "config.json"
+  from drivemvs_jax.train import checkpoint  # pylint: disable=g-import-not-at-top
+  path = pathlib.Path(workdir) / checkpoint.CONFIG_FILE
   if path.is_file():
-    try:
-      raw = json.loads(path.read_text())
-    except json.JSONDecodeError as e:
-      raise ValueError(f"{path}: not valid JSON ({e})") from e
-    if not isinstance(raw, dict) or not isinstance(raw.get("model"), dict):
+    run_config = checkpoint.read_config(workdir)
+    if not isinstance(run_config.get("model"), ml_collections.ConfigDict):
       raise KeyError(f"{path}: expected a training config with a 'model' section")
-    return ml_collections.ConfigDict(raw["model"])
+    return run_config.model
   if "model" not in config:
     raise KeyError(f"--workdir {workdir}: no config.json and config.model is missing: "
                    "evaluating a run needs its model config")

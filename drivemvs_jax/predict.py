@@ -265,11 +265,11 @@ def _load_config(config_path: str | None, workdir: str | None) -> ml_collections
   from drivemvs_jax import evaluate  # pylint: disable=g-import-not-at-top
   if config_path:
     return evaluate.with_defaults(evaluate.load_config_file(config_path))
-  if workdir and (pathlib.Path(workdir) / "config.json").is_file():
-    raw = json.loads((pathlib.Path(workdir) / "config.json").read_text())
-    return evaluate.with_defaults(ml_collections.ConfigDict(raw))
   if workdir:
-    raise FileNotFoundError(f"--workdir {workdir}: no config.json; pass --config")
+    from drivemvs_jax.train import checkpoint  # pylint: disable=g-import-not-at-top
+    if not (pathlib.Path(workdir) / checkpoint.CONFIG_FILE).is_file():
+      raise FileNotFoundError(f"--workdir {workdir}: no config.json; pass --config")
+    return evaluate.with_defaults(checkpoint.read_config(workdir))
   return evaluate.with_defaults(None)
 
 

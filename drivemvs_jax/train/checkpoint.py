@@ -85,7 +85,13 @@ def read_config(workdir: PathLike) -> ml_collections.ConfigDict:
   path = pathlib.Path(workdir) / CONFIG_FILE
   if not path.exists():
     raise FileNotFoundError(f"{path}: no config.json in the workdir")
-  return ml_collections.ConfigDict(json.loads(path.read_text()))
+  try:
+    raw = json.loads(path.read_text())
+  except json.JSONDecodeError as e:
+    raise ValueError(f"{path}: not valid JSON ({e})") from e
+  if not isinstance(raw, dict):
+    raise ValueError(f"{path}: expected a JSON object (a training config)")
+  return ml_collections.ConfigDict(raw)
 
 
 # ------------------------------------------------------------------------------------------
