@@ -118,9 +118,12 @@ def forward_row(variant: str, image_hw, sources: int, frames: int, dtype: str,
   return row
 
 
-def _train_step_parts(config, batch: dict[str, np.ndarray]):
+def _train_step_parts(config, batch: dict[str, np.ndarray], abstract: bool = False):
   """The training loop's jitted step, sharded state and batch for `config` (train/loop.py's
-  construction without data, checkpoints or logging): (step, state, device batch, mesh)."""
+  construction without data, checkpoints or logging): (step, state, device batch, mesh).
+
+  With `abstract`, state and batch are ShapeDtypeStructs on their shardings (to lower and
+  compile the step without initialising anything)."""
   import flax.linen as nn  # pylint: disable=g-import-not-at-top
   from drivemvs_jax.models import drivemvs  # pylint: disable=g-import-not-at-top
   from drivemvs_jax.train import optim  # pylint: disable=g-import-not-at-top
@@ -138,11 +141,16 @@ def _train_step_parts(config, batch: dict[str, np.ndarray]):
                                      total_steps=int(config.train.num_steps))
   abstract, names = state_lib.abstract_train_state(model_init, tx, rng, abstract_variables=boxed)
   shardings = sharding_lib.state_shardings(abstract, mesh, rules, param_names=names)
-  init = jax.jit(lambda r: state_lib.init_state(model_init(r), tx, r),
-                 in_shardings=sharding_lib.replicated(mesh), out_shardings=shardings)
   step = sharding_lib.jit_train_step(
       step_lib.make_train_step(step_lib.model_loss_fn(model, config.loss), tx, lr_fns),
       shardings, mesh)
+  if abstract:
+    on = lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s)
+    batch_sharding = sharding_lib.batch_sharding(mesh)
+    return (step, jax.tree.map(on, abstract, shardings),
+            {k: on(np.asarray(v), batch_sharding) for k, v in batch.items()}, mesh)
+  init = jax.jit(lambda r: state_lib.init_state(model_init(r), tx, r),
+                 in_shardings=sharding_lib.replicated(mesh), out_shardings=shardings)
   return step, init(rng), sharding_lib.shard_batch(batch, mesh), mesh
 
 
@@ -337,6 +345,16 @@ def main(argv=None) -> int:
         r = forward_row("full", (480, 640), kw["sources"], kw["frames"], "float32", 0, peak,
                         run=False, **overrides)
         rows.append({"variant": "full", "axis": axis, "value": value,
+                     "peak_bytes": r.get("peak_bytes"), "temp_bytes": r.get("temp_bytes")})
+    if not args.quick:
+      # The train step of configs/full.py:synthetic (remat, scanned blocks) over T, compiled
+      # only: the rows say what a device must hold before anything is run.
+      from bench import train_memory  # pylint: disable=g-import-not-at-top
+      for frames in (1, 2, 4):
+        log(f"train memory full T={frames}")
+        config = _load_config(f"configs/full.py:synthetic,batch=1,frames={frames}")
+        r = train_memory.measure(config)
+        rows.append({"variant": "full train step", "axis": "frames", "value": frames,
                      "peak_bytes": r.get("peak_bytes"), "temp_bytes": r.get("temp_bytes")})
     results["memory"] = rows
 

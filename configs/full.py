@@ -16,12 +16,17 @@ truth (virtual LiDAR, 8-64 beams).
 
 Arguments: `synthetic` (the same model and recipe on the built-in synthetic world: no
 download), `steps=N`, `batch=B`, `sources=N` (source views per frame, 2..7), `frames=T`.
-On a CPU the train step at T=4, batch 1 needs ~67 GB (XLA CPU buffer assignment);
-`configs/full.py:synthetic,batch=1,frames=1` runs (46 s/step, peak RSS 20.6 GB on 2 cores).
+
+Training memory: the ViT blocks run under `nn.scan` and every part is rematerialised
+(`model.remat`), and the TCC's attentions run over query chunks: XLA's compiled peak of the
+train step at T=4, batch 1, 640x480 is 21.4 GB on the CPU backend (71 GB without; see
+`python -m bench.train_memory`). Set `--config.model.remat='()'` where memory is plentiful:
+the step is ~1/3 cheaper without recomputation.
 """
 
 from drivemvs_jax.config_lib import base_config, parse_arg
 from drivemvs_jax.data import config as data_config
+from drivemvs_jax.models import variants as model_variants
 
 PAPER_SOURCES = ("tartanair", "tartanground", "vkitti2", "mvssynth")
 
@@ -31,6 +36,9 @@ def get_config(arg=None):
                    root="")
   config = base_config(variant="full", image_hw=(480, 640), frames=args.frames,
                        sources=args.sources, batch_size=args.batch, num_steps=args.steps)
+  # Memory for compute (module docstring); scanned blocks are also faster to compile.
+  config.model.scan_blocks = True
+  config.model.remat = model_variants.REMAT_PARTS
   config.train.log_every = 50
   config.train.checkpoint_every = 2000
   config.train.eval_every = 5000

@@ -36,7 +36,8 @@ L^2 bytes: 1.4 MB for L = 1200 at 640x480) and a static [T, T] frame mask, combi
 (23 MB per clip for L = 1200, T = 4). Without a fused attention kernel the
 cross-attention logits are [B*T, heads, L, T*L] floats per merge point: 1.1 GB in float32 for
 B=1, T=4, 12 heads, L=1200 (half in bfloat16), and they are kept for the backward pass unless
-the blocks are rematerialised.
+`remat` is set: then SA_m, MaskSA_m, CA_m and every block keep only their inputs and recompute
+the rest in the backward pass.
 """
 from __future__ import annotations
 
@@ -71,7 +72,8 @@ def temporal_neighbourhood(num_frames: int, radius: int) -> np.ndarray:
 
 
 def masked_attention(q: Array, k: Array, v: Array, mask: Array,
-                     implementation: Optional[str] = None) -> Array:
+                     implementation: Optional[str] = None,
+                     query_chunk: Optional[int] = None) -> Array:
   """softmax(q k^T / sqrt(hd)) v over the keys `mask` allows; exactly 0 for rows with none.
 
   Args:
@@ -79,11 +81,32 @@ def masked_attention(q: Array, k: Array, v: Array, mask: Array,
     k, v: [B, Lk, heads, hd].
     mask: bool broadcastable to [B, 1|heads, Lq, Lk]; True = attend.
     implementation: passed to `jax.nn.dot_product_attention`.
+    query_chunk: with Lq > query_chunk, the queries run in chunks of this many rows, one after
+      the other (`lax.map`) and each chunk rematerialised: the [B, heads, chunk, Lk] logits of
+      one chunk are all that is ever live, forward or backward (XLA's CPU scheduler otherwise
+      keeps every attention's logits until the backward pass). Same result as one pass.
 
   Returns:
     [B, Lq, heads, hd].
   """
-  mask = jnp.broadcast_to(mask, (q.shape[0], mask.shape[1], q.shape[1], k.shape[1]))
+  b, lq = q.shape[:2]
+  mask = jnp.broadcast_to(mask, (b, mask.shape[1], lq, k.shape[1]))
+  if not query_chunk or lq <= query_chunk:
+    return _masked_attention(q, k, v, mask, implementation)
+  n = -(-lq // query_chunk)
+  pad = n * query_chunk - lq  # padded query rows have no key: their output is 0, dropped below
+  q = jnp.pad(q, ((0, 0), (0, pad), (0, 0), (0, 0)))
+  mask = jnp.pad(mask, ((0, 0), (0, 0), (0, pad), (0, 0)))
+  q_chunks = jnp.moveaxis(q.reshape((b, n, query_chunk) + q.shape[2:]), 1, 0)
+  mask_chunks = jnp.moveaxis(mask.reshape(mask.shape[:2] + (n, query_chunk, -1)), 2, 0)
+  chunk = jax.checkpoint(lambda qm: _masked_attention(qm[0], k, v, qm[1], implementation))
+  out = jax.lax.map(chunk, (q_chunks, mask_chunks))  # [n, B, chunk, heads, hd]
+  return jnp.moveaxis(out, 0, 1).reshape((b, n * query_chunk) + out.shape[3:])[:, :lq]
+
+
+def _masked_attention(q: Array, k: Array, v: Array, mask: Array,
+                      implementation: Optional[str]) -> Array:
+  """masked_attention in one pass; mask [B, 1|heads, Lq, Lk]."""
   any_key = jnp.any(mask, axis=-1, keepdims=True)  # [B, 1|heads, Lq, 1]
   safe_mask = mask | ~any_key  # every row has a key: softmax is defined everywhere
   out = vit.dot_product_attention(q, k, v, mask=safe_mask, implementation=implementation)
@@ -101,9 +124,11 @@ class RefineSelfAttention(nn.Module):
   Returns only the attention branch (the caller adds the residual); with a key mask, a sample
   with no valid key gets exactly 0.
   Params: norm, qkv (Dense C -> 3C), proj (Dense C -> C, zero-init).
+  `query_chunk`: see `masked_attention`.
   """
   num_heads: int
   attention_impl: Optional[str] = None
+  query_chunk: Optional[int] = None
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
 
@@ -118,10 +143,12 @@ class RefineSelfAttention(nn.Module):
     qkv = layers.Dense(3 * c, kernel_axes=(layers.EMBED, layers.QKV), name="qkv", **kw)(h)
     qkv = qkv.reshape(b, l, 3, self.num_heads, c // self.num_heads)
     q, k, v = qkv[:, :, 0], qkv[:, :, 1], qkv[:, :, 2]
-    if key_valid is None:
+    if key_valid is None and not self.query_chunk:
       out = vit.dot_product_attention(q, k, v, implementation=self.attention_impl)
     else:
-      out = masked_attention(q, k, v, key_valid[:, None, None, :], self.attention_impl)
+      keys = jnp.ones((b, l), bool) if key_valid is None else key_valid
+      out = masked_attention(q, k, v, keys[:, None, None, :], self.attention_impl,
+                             self.query_chunk)
     out = layers.Dense(c, kernel_init=nn.initializers.zeros_init(),
                        kernel_axes=(layers.HEADS, layers.EMBED), name="proj", **kw)(
                            out.reshape(b, l, c))
@@ -135,9 +162,11 @@ class RefineCrossAttention(nn.Module):
   """Pre-LN multi-head cross-attention with a zero-initialised output projection (CA).
 
   Params: norm_q, norm_kv, q (Dense C -> C), kv (Dense C -> 2C), proj (Dense C -> C, zero-init).
+  `query_chunk`: see `masked_attention`.
   """
   num_heads: int
   attention_impl: Optional[str] = None
+  query_chunk: Optional[int] = None
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
 
@@ -167,7 +196,8 @@ class RefineCrossAttention(nn.Module):
         _ln("norm_kv", **kw)(keys)).reshape(bk, 1, lk, 2, self.num_heads, hd)
     kv = jnp.broadcast_to(kv, (bk, bq // bk) + kv.shape[2:]).reshape(bq, lk, 2, self.num_heads,
                                                                      hd)
-    out = masked_attention(q, kv[:, :, 0], kv[:, :, 1], mask, self.attention_impl)
+    out = masked_attention(q, kv[:, :, 0], kv[:, :, 1], mask, self.attention_impl,
+                           self.query_chunk)
     out = layers.Dense(c, kernel_init=nn.initializers.zeros_init(),
                        kernel_axes=(layers.HEADS, layers.EMBED), name="proj", **kw)(
                            out.reshape(bq, lq, c))
@@ -184,6 +214,8 @@ class TripleCuesCombiner(cv_encoder.CostVolumeViT):
     spatial_radius: and from tokens within this Chebyshev distance on the token grid.
     use_mono_refine: add SA_m on the mono tokens before each fuser.
     use_metric: add MaskSA_m on the metric stream and CA_m into the CV stream.
+    query_chunk: run SA_m, MaskSA_m and CA_m over chunks of this many queries
+      (`masked_attention`); None: all at once.
   Params (new): mono_sa_{m}, metric_sa_{m} (RefineSelfAttention), metric_ca_{m}
   (RefineCrossAttention), all with zero-initialised `proj`.
   """
@@ -191,6 +223,7 @@ class TripleCuesCombiner(cv_encoder.CostVolumeViT):
   spatial_radius: int = 2
   use_mono_refine: bool = True
   use_metric: bool = True
+  query_chunk: Optional[int] = None
 
   @nn.compact
   def __call__(self, tokens: Array, grid_hw: Tuple[int, int], mono_feats: Sequence[TokenLayer],
@@ -227,6 +260,7 @@ class TripleCuesCombiner(cv_encoder.CostVolumeViT):
                        f"mono layers, got {len(mono_feats)}")
     kw = dict(attention_impl=self.attention_impl, dtype=self.dtype,
               param_dtype=self.param_dtype)
+    sa_kw = dict(kw, query_chunk=self.query_chunk)
 
     if self.use_metric:
       if metric_tokens is None:
@@ -252,13 +286,15 @@ class TripleCuesCombiner(cv_encoder.CostVolumeViT):
         mono_patch, mono_cls = mono_feats[m]
         if self.use_mono_refine:
           seq = jnp.concatenate([mono_cls[:, None, :], mono_patch], axis=1)
-          seq = seq + RefineSelfAttention(self.num_heads, name=f"mono_sa_{m}", **kw)(seq)
+          seq = seq + layers.call_remat(
+              self.remat, RefineSelfAttention(self.num_heads, name=f"mono_sa_{m}", **sa_kw), seq)
           mono_patch, mono_cls = seq[:, 1:], seq[:, 0]
         fused = self.fuse(m, (mono_patch, mono_cls))
         aux[f"fuser_out/before_block{i:02d}"] = fused
         x = x + fused.astype(x.dtype)
         if self.use_metric:
-          metric = metric + RefineSelfAttention(self.num_heads, name=f"metric_sa_{m}", **kw)(
+          metric = metric + layers.call_remat(
+              self.remat, RefineSelfAttention(self.num_heads, name=f"metric_sa_{m}", **sa_kw),
               metric, metric_valid)
           metric = jnp.where(metric_valid[..., None], metric, 0.0)
           ca = self._cross_attend(m, x[:, 1:], metric, ca_mask, num_frames, kw)
@@ -287,5 +323,7 @@ class TripleCuesCombiner(cv_encoder.CostVolumeViT):
     """CA_m: queries [B*T, L, C] attend to the clip's metric tokens [B*T, L, C] -> [B*T, L, C]."""
     bt, l, c = metric.shape
     keys = metric.reshape(bt // num_frames, num_frames * l, c)  # the clip's T*L metric tokens
-    return RefineCrossAttention(self.num_heads, name=f"metric_ca_{m}", **kw)(queries, keys,
-                                                                             mask)
+    # Rematerialised, the [B*T, heads, L, T*L] logits live only while this CA runs.
+    return layers.call_remat(
+        self.remat, RefineCrossAttention(self.num_heads, query_chunk=self.query_chunk,
+                                         name=f"metric_ca_{m}", **kw), queries, keys, mask)

@@ -115,6 +115,7 @@ class CostVolumeViT(nn.Module):
     output_blocks: blocks whose outputs are returned (2, 5, 8, 11).
     scan_blocks: run each run of blocks between fuse points as one `nn.scan` (params
       `blocks_scan_{start}_{stop-1}`, stacked on a leading "layers" axis).
+    remat: rematerialise every block in the backward pass (`vit.run_blocks`).
   Params: cls_token, pos_embed, blocks_{i} (vit.Block) or blocks_scan_{start}_{stop-1},
   fusers_{m} (Dense mono C -> C).
   """
@@ -130,6 +131,7 @@ class CostVolumeViT(nn.Module):
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
   scan_blocks: bool = False
+  remat: bool = False
 
   @nn.nowrap
   def embed_tokens(self, tokens: Array, grid_hw: Tuple[int, int]) -> Tuple[Array, Array]:
@@ -176,7 +178,7 @@ class CostVolumeViT(nn.Module):
   @nn.nowrap
   def run_blocks(self, start: int, stop: int, x: Array) -> Tuple[Array, List[Array]]:
     """Blocks [start, stop) (a run of `block_runs`) on x [B, 1+L, C]: (x, per-block outputs)."""
-    return vit.run_blocks(self._make_block, start, stop, x, self.scan_blocks)
+    return vit.run_blocks(self._make_block, start, stop, x, self.scan_blocks, self.remat)
 
   @nn.nowrap
   def collect_outputs(self, start: int, block_outputs: Sequence[Array], aux: Dict[str, Array],

@@ -71,6 +71,8 @@ class DPTHead(nn.Module):
     sky_heads: build the 4 sky heads.
     temporal_layer: optional factory; see the module docstring.
     in_channels: token width C; None accepts any (it is read from the tokens).
+    remat: rematerialise the temporal layers, fusion blocks and output heads in the backward
+      pass (the full-resolution head activations dominate the decoder's training memory).
   Params: projects_{0..3}, resize_layers_{0,1,3}, layer{1..4}_rn, refinenet{1..4},
     output_convs_{0..3}, sky_convs_{0..3} [, temporal_{0..3}].
   """
@@ -81,6 +83,7 @@ class DPTHead(nn.Module):
   sky_heads: bool = True
   temporal_layer: Optional[Callable[..., nn.Module]] = None
   in_channels: Optional[int] = None
+  remat: bool = False
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
 
@@ -115,7 +118,8 @@ class DPTHead(nn.Module):
     def temporal(i: int, x: Array) -> Array:
       if self.temporal_layer is None:
         return x
-      y = self.temporal_layer(name=f"temporal_{i}")(x, temporal_ctx)
+      y = layers.call_remat(self.remat, self.temporal_layer(name=f"temporal_{i}"), x,
+                            temporal_ctx)
       if y.shape != x.shape:
         raise ValueError(f"DPTHead temporal_{i}: returned {y.shape}, expected {x.shape}")
       return y
@@ -154,13 +158,16 @@ class DPTHead(nn.Module):
     layer_1_rn, layer_2_rn, layer_3_rn, layer_4_rn = rn
 
     # Fusion, coarsest first.
-    fusion = lambda i: layers.FeatureFusionBlock(self.features, name=f"refinenet{i}", **kw)
-    path_4 = fusion(4)(layer_4_rn, size=layer_3_rn.shape[1:3])
+    def fusion(i, *inputs, size=None):
+      block = layers.FeatureFusionBlock(self.features, name=f"refinenet{i}", **kw)
+      return layers.call_remat(self.remat, block, *inputs, size=size)
+
+    path_4 = fusion(4, layer_4_rn, size=layer_3_rn.shape[1:3])
     path_4 = temporal(2, path_4)
-    path_3 = fusion(3)(path_4, layer_3_rn, size=layer_2_rn.shape[1:3])
+    path_3 = fusion(3, path_4, layer_3_rn, size=layer_2_rn.shape[1:3])
     path_3 = temporal(3, path_3)
-    path_2 = fusion(2)(path_3, layer_2_rn, size=layer_1_rn.shape[1:3])
-    path_1 = fusion(1)(path_2, layer_1_rn)
+    path_2 = fusion(2, path_3, layer_2_rn, size=layer_1_rn.shape[1:3])
+    path_1 = fusion(1, path_2, layer_1_rn)
     paths = (path_1, path_2, path_3, path_4)
     for i, x in enumerate(paths, start=1):
       aux[f"path_{i}"] = x
@@ -170,12 +177,12 @@ class DPTHead(nn.Module):
     if self.sky_heads:
       out["sky_logits"] = []
     for i, x in enumerate(paths):
-      logits, up = OutputHead(self.features, self.head_scale(i), self.head_hidden,
-                              name=f"output_convs_{i}", **kw)(x)
+      head = lambda name: OutputHead(self.features, self.head_scale(i), self.head_hidden,
+                                     name=name, **kw)
+      logits, up = layers.call_remat(self.remat, head(f"output_convs_{i}"), x)
       aux[f"output_convs_{i}_upsampled"] = up
       out["depth_logits"].append(logits[..., 0])
       if self.sky_heads:
-        sky, _ = OutputHead(self.features, self.head_scale(i), self.head_hidden,
-                            name=f"sky_convs_{i}", **kw)(x)
+        sky, _ = layers.call_remat(self.remat, head(f"sky_convs_{i}"), x)
         out["sky_logits"].append(sky[..., 0])
     return out, aux

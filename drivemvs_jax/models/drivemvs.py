@@ -34,9 +34,9 @@ from drivemvs_jax import batch as batch_lib
 from drivemvs_jax.geometry import cameras, depth_bins
 from drivemvs_jax.models import combiner as combiner_lib
 from drivemvs_jax.models import cost_volume as cost_volume_lib
-from drivemvs_jax.models import cv_encoder, depth_range, dpt, matching_encoder
+from drivemvs_jax.models import cv_encoder, depth_range, dpt, layers, matching_encoder
 from drivemvs_jax.models import prompt_encoder as prompt_encoder_lib
-from drivemvs_jax.models import temporal, vit
+from drivemvs_jax.models import temporal, variants, vit
 
 Array = Any
 
@@ -67,11 +67,18 @@ class DriveMVS(nn.Module):
     cfg = self.config
     dtype = _dtype(cfg.dtype)
     mcfg, ocfg, ccfg, dcfg = cfg.matching, cfg.mono, cfg.combiner, cfg.decoder
+    remat = tuple(cfg.get("remat", ()))
+    unknown = sorted(set(remat) - set(variants.REMAT_PARTS))
+    if unknown:
+      raise ValueError(f"model.remat: unknown parts {unknown}; expected a subset of "
+                       f"{variants.REMAT_PARTS}")
+    self._remat = remat
     self.matching_encoder = matching_encoder.MatchingEncoder(
         mcfg.feature_dim, mcfg.stem_dim, mcfg.head_dim)
     self.mono_encoder = vit.MonoEncoder(ocfg.embed_dim, ocfg.depth, ocfg.num_heads,
                                         ocfg.mlp_ratio, tuple(ocfg.layers), dtype=dtype,
-                                        scan_blocks=cfg.get("scan_blocks", False))
+                                        scan_blocks=cfg.get("scan_blocks", False),
+                                        remat="mono" in remat)
     self.cost_volume = cost_volume_lib.CostVolume(
         cfg.num_planes, cfg.cost_volume.pacv, cfg.cost_volume.plane_chunk,
         abs_hidden=tuple(cfg.cost_volume.abs_hidden), remat=cfg.cost_volume.remat)
@@ -82,18 +89,21 @@ class DriveMVS(nn.Module):
         ccfg.embed_dim, ccfg.depth, ccfg.num_heads, ccfg.mlp_ratio,
         fuse_blocks=tuple(ccfg.fuse_blocks), output_blocks=tuple(ccfg.output_blocks),
         temporal_radius=ccfg.temporal_radius, spatial_radius=ccfg.spatial_radius,
-        use_mono_refine=ccfg.mono_refine, use_metric=ccfg.metric, dtype=dtype,
-        scan_blocks=cfg.get("scan_blocks", False))
+        use_mono_refine=ccfg.mono_refine, use_metric=ccfg.metric,
+        query_chunk=ccfg.get("query_chunk") or None, dtype=dtype,
+        scan_blocks=cfg.get("scan_blocks", False), remat="combiner" in remat)
     if cfg.prompt_encoder.enabled:
       self.prompt_encoder = prompt_encoder_lib.PromptEncoder(
-          ccfg.embed_dim, tuple(cfg.prompt_encoder.stage_channels), dtype=dtype)
+          ccfg.embed_dim, tuple(cfg.prompt_encoder.stage_channels), remat="prompt" in remat,
+          dtype=dtype)
     temporal_layer = None
     if dcfg.temporal:
       temporal_layer = functools.partial(temporal.TemporalLayer, num_heads=dcfg.temporal_heads,
                                          use_motion=dcfg.motion, dtype=dtype)
     self.decoder = dpt.DPTHead(dcfg.features, tuple(dcfg.out_channels),
                                prediction_scale=dcfg.prediction_scale, sky_heads=dcfg.sky_heads,
-                               temporal_layer=temporal_layer, dtype=dtype)
+                               temporal_layer=temporal_layer, remat="decoder" in remat,
+                               dtype=dtype)
 
   def __call__(self, batch: Mapping[str, Array], *, train: bool = False,
                depth_range_mode: str = "batch", num_refinement_steps: int = 0,
@@ -174,7 +184,8 @@ class DriveMVS(nn.Module):
     # -------------------------------------------------------------------- encoders
     normed = matching_encoder.imagenet_normalize(images.astype(jnp.float32))
     normed = normed.reshape(bt, v, h, w, 3)
-    feats = self.matching_encoder(normed.reshape(bt * v, h, w, 3), train=train)
+    feats = layers.call_remat("matching" in self._remat, self.matching_encoder,
+                              normed.reshape(bt * v, h, w, 3), train=train)
     fh, fw = feats.shape[1:3]
     feats = feats.reshape(bt, v, fh, fw, -1)
 

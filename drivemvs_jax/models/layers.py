@@ -47,6 +47,19 @@ DENSE_KERNEL_AXES = (CONV_IN, CONV_OUT)
 PaddingLike = Union[int, Tuple[int, int], Sequence[Tuple[int, int]]]
 
 
+def call_remat(enabled: bool, module: nn.Module, *args: Any, **static_kwargs: Any) -> Any:
+  """`module(*args, **static_kwargs)`, rematerialised in the backward pass when `enabled`.
+
+  With `enabled`, only the inputs are kept for the gradient and the module's activations are
+  recomputed (`nn.remat`, i.e. `jax.checkpoint`): memory for compute. `args` are pytrees of
+  arrays (None allowed); `static_kwargs` are closed over, so Python values (sizes, flags) stay
+  static. Parameter names are those of the plain call.
+  """
+  if not enabled:
+    return module(*args, **static_kwargs)
+  return nn.remat(lambda mdl, *a: mdl(*a, **static_kwargs))(module, *args)
+
+
 def partitioned(init: Initializer, axes: Optional[Sequence[Optional[str]]]) -> Initializer:
   """Wraps `init` so its parameter carries logical axis names (no-op when axes is None)."""
   if axes is None:

@@ -69,6 +69,18 @@ def blur_pool(x: jax.Array) -> jax.Array:
       dimension_numbers=("NHWC", "HWIO", "NHWC"), feature_group_count=c)
 
 
+def max_pool_2x2_stride_1(x: jax.Array) -> jax.Array:
+  """2x2 max-pool at stride 1 without padding: [N, H, W, C] -> [N, H-1, W-1, C].
+
+  The maximum of the four shifted views, elementwise: the same values as a reduce-window max,
+  and a backward pass of selects instead of XLA's select-and-scatter, which on CPU builds
+  index tensors of 4 x int32 per input element (0.9 GB for the 12 views of a 640x480 clip).
+  """
+  top = jnp.maximum(x[:, :-1, :-1], x[:, :-1, 1:])
+  bottom = jnp.maximum(x[:, 1:, :-1], x[:, 1:, 1:])
+  return jnp.maximum(top, bottom)
+
+
 def instance_norm(x: jax.Array, eps: float = INSTANCE_NORM_EPS) -> jax.Array:
   """InstanceNorm2d without affine: per sample and channel over H, W; biased variance.
 
@@ -127,7 +139,7 @@ class MatchingEncoder(nn.Module):
     x = nn.BatchNorm(use_running_average=not train, momentum=BN_MOMENTUM, epsilon=BN_EPS,
                      name="bn1")(x)
     x = nn.relu(x)
-    x = nn.max_pool(x, (2, 2), strides=(1, 1), padding="VALID")
+    x = max_pool_2x2_stride_1(x)
     self.sow("intermediates", "max_pool_out", x)
     x = blur_pool(x)
     self.sow("intermediates", "blur_pool_out", x)

@@ -53,11 +53,20 @@ def masked_max_pool_2x2(features: Array, valid: Array) -> tuple[Array, Array]:
   b, h, w, c = features.shape
   if h % 2 or w % 2:
     raise ValueError(f"masked_max_pool_2x2 needs even H and W, got {h}x{w}")
-  blocks = features.reshape(b, h // 2, 2, w // 2, 2, c)
-  block_valid = valid.reshape(b, h // 2, 2, w // 2, 2)
+  # [B, H/2, W/2, 4 window positions, C].
+  blocks = features.reshape(b, h // 2, 2, w // 2, 2, c).transpose(0, 1, 3, 2, 4, 5)
+  blocks = blocks.reshape(b, h // 2, w // 2, 4, c)
+  block_valid = valid.reshape(b, h // 2, 2, w // 2, 2).transpose(0, 1, 3, 2, 4)
+  block_valid = block_valid.reshape(b, h // 2, w // 2, 4)
   masked = jnp.where(block_valid[..., None], blocks, -jnp.inf)
-  pooled_valid = jnp.any(block_valid, axis=(2, 4))
-  pooled = jnp.where(pooled_valid[..., None], jnp.max(masked, axis=(2, 4)), 0.0)
+  # The maximum is gathered at its argmax (the first on ties, as PyTorch's max-pool), so the
+  # gradient goes to exactly one position. `jnp.max`'s gradient finds the position again by
+  # `input == max`, which fails under jit when XLA recomputes the input in another fusion with
+  # other rounding (exact erf-GELU): it lost a tenth of this encoder's gradient.
+  argmax = jnp.argmax(masked, axis=3, keepdims=True)
+  pooled = jnp.take_along_axis(masked, argmax, axis=3)[:, :, :, 0]
+  pooled_valid = jnp.any(block_valid, axis=-1)
+  pooled = jnp.where(pooled_valid[..., None], pooled, 0.0)
   return pooled.astype(features.dtype), pooled_valid
 
 
@@ -116,11 +125,14 @@ class PromptEncoder(nn.Module):
     embed_dim: combiner width C (divisible by 4 for the 2-D sin-cos embedding).
     stage_channels: widths of the four stages (each halves H and W).
     num_groups: GroupNorm groups in the ConvBlocks (gcd(num_groups, width): always defined).
+    remat: rematerialise the ConvBlocks in the backward pass (the full-resolution first stage
+      dominates the encoder's training memory).
     dtype: compute dtype (params stay float32).
   """
   embed_dim: int
   stage_channels: Sequence[int] = STAGE_CHANNELS
   num_groups: int = 8
+  remat: bool = False
   dtype: Any = jnp.float32
 
   @nn.compact
@@ -162,9 +174,12 @@ class PromptEncoder(nn.Module):
     x = jnp.concatenate([logit[..., None], valid[..., None].astype(jnp.float32), coords],
                         axis=-1).astype(self.dtype)
 
+    pool = jax.checkpoint(masked_max_pool_2x2) if self.remat else masked_max_pool_2x2
     for i, width in enumerate(self.stage_channels):
-      x = ConvBlock(width, self.num_groups, dtype=self.dtype, name=f"stage{i}")(x)
-      x, valid = masked_max_pool_2x2(x, valid)
+      x = layers.call_remat(self.remat,
+                            ConvBlock(width, self.num_groups, dtype=self.dtype, name=f"stage{i}"),
+                            x)
+      x, valid = pool(x, valid)
 
     x = _conv(self.embed_dim, 1, "proj", self.dtype)(x)
     gh, gw = h // factor, w // factor

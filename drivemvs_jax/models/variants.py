@@ -25,6 +25,10 @@ from __future__ import annotations
 import ml_collections
 
 VARIANTS = ("full", "mvsanywhere", "vectors", "vectors_drivemvs", "tiny", "test")
+# `remat` entries: the matching encoder (whole); the mono ViT's blocks; the TCC's blocks and
+# refine/cross attentions; the prompt encoder's conv blocks; the DPT decoder's temporal layers,
+# fusion blocks and heads.
+REMAT_PARTS = ("matching", "mono", "combiner", "prompt", "decoder")
 
 
 def _base(embed_dim: int, heads: int, planes: int, dpt_features: int,
@@ -35,6 +39,10 @@ def _base(embed_dim: int, heads: int, planes: int, dpt_features: int,
   # Mono ViT / combiner blocks under nn.scan (params `blocks_scan_{a}_{b}`, stacked on a
   # leading "layers" axis; convert/vit_dpt.py::to_model_layout): same outputs, faster compile.
   c.scan_blocks = False
+  # Parts rematerialised in the backward pass (REMAT_PARTS): their activations are recomputed
+  # instead of kept, ~1/3 more train-step compute for a fraction of the memory. The cost
+  # volume has its own per-plane switch (`cost_volume.remat`).
+  c.remat = ()
   c.num_planes = planes
   c.matching = ml_collections.ConfigDict(dict(feature_dim=16, stem_dim=64, head_dim=128))
   c.cost_volume = ml_collections.ConfigDict(dict(
@@ -47,7 +55,10 @@ def _base(embed_dim: int, heads: int, planes: int, dpt_features: int,
   c.combiner = ml_collections.ConfigDict(dict(
       embed_dim=embed_dim, depth=12, num_heads=heads, mlp_ratio=4.0,
       fuse_blocks=(2, 5, 8, 11), output_blocks=(2, 5, 8, 11),
-      mono_refine=True, metric=True, spatial_radius=4, temporal_radius=1))
+      mono_refine=True, metric=True, spatial_radius=4, temporal_radius=1,
+      # SA_m, MaskSA_m and CA_m over chunks of this many queries, one after the other (0: all
+      # at once); the full model's CA logits [B*T, heads, L, T*L] are 1.1 GB at 640x480, T=4.
+      query_chunk=0))
   c.prompt_encoder = ml_collections.ConfigDict(dict(enabled=True,
                                                     stage_channels=(32, 64, 128, 256)))
   c.decoder = ml_collections.ConfigDict(dict(
@@ -73,6 +84,7 @@ def model_config(variant: str = "full", **overrides) -> ml_collections.ConfigDic
   """The model config of a variant; keyword overrides replace top-level fields."""
   if variant == "full":
     c = _base(768, 12, 64, 128, (96, 192, 384, 768), (128, 256), (96, 192))
+    c.combiner.query_chunk = 300
   elif variant == "mvsanywhere":
     c = _mvsanywhere_switches(_base(768, 12, 64, 128, (96, 192, 384, 768), (128, 256),
                                     (96, 192)))

@@ -227,7 +227,7 @@ def _scan_step(block: nn.Module, x: Array, _: Any) -> Tuple[Array, Array]:
 
 
 def run_blocks(make_block: Callable[[str], nn.Module], start: int, stop: int, x: Array,
-               scan: bool) -> Tuple[Array, List[Array]]:
+               scan: bool, remat: bool = False) -> Tuple[Array, List[Array]]:
   """Runs blocks [start, stop) on x, one module per block or one scanned module.
 
   Call inside a compact method (or a nowrap helper of one): the blocks become children of
@@ -239,6 +239,7 @@ def run_blocks(make_block: Callable[[str], nn.Module], start: int, stop: int, x:
     x: [B, L, C] residual stream.
     scan: False: blocks `blocks_{i}`; True: one `nn.scan` named `scanned_run_name(start,
       stop)` with params stacked on a leading "layers" axis.
+    remat: rematerialise each block in the backward pass (only its input is kept).
 
   Returns:
     (x after the run, [each block's output [B, L, C], in block order]).
@@ -248,10 +249,12 @@ def run_blocks(make_block: Callable[[str], nn.Module], start: int, stop: int, x:
   if not scan:
     outputs = []
     for i in range(start, stop):
-      x = make_block(f"blocks_{i}")(x)
+      x = layers.call_remat(remat, make_block(f"blocks_{i}"), x)
       outputs.append(x)
     return x, outputs
-  scanned = nn.scan(_scan_step, variable_axes={"params": 0}, split_rngs={"params": True},
+  # Inside a scan the loop already keeps the recomputation apart: CSE protection not needed.
+  step = nn.remat(_scan_step, prevent_cse=False) if remat else _scan_step
+  scanned = nn.scan(step, variable_axes={"params": 0}, split_rngs={"params": True},
                     length=stop - start, metadata_params={nn.PARTITION_NAME: LAYERS})
   x, per_block = scanned(make_block(scanned_run_name(start, stop)), x, None)
   return x, [per_block[j] for j in range(stop - start)]
@@ -409,6 +412,7 @@ class VisionTransformer(nn.Module):
     interpolate_offset: 0.1 as DINOv2.
     scan_blocks: run the blocks as one `nn.scan` (params `blocks_scan_0_{depth-1}`, stacked
       on a leading "layers" axis) instead of `blocks_{i}`; same outputs, faster compile.
+    remat: rematerialise every block in the backward pass (see `run_blocks`).
   """
   embed_dim: int = 768
   depth: int = 12
@@ -422,6 +426,7 @@ class VisionTransformer(nn.Module):
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
   scan_blocks: bool = False
+  remat: bool = False
 
   @nn.compact
   def __call__(self, images: Array, indices: Sequence[int],
@@ -474,7 +479,7 @@ class VisionTransformer(nn.Module):
     make_block = lambda name: Block(c, self.num_heads, self.mlp_ratio,
                                     layerscale_init=self.layerscale_init,
                                     attention_impl=self.attention_impl, name=name, **kw)
-    x, block_outputs = run_blocks(make_block, 0, self.depth, x, self.scan_blocks)
+    x, block_outputs = run_blocks(make_block, 0, self.depth, x, self.scan_blocks, self.remat)
     for i, out in enumerate(block_outputs):
       aux[f"block_output_{i:02d}"] = out
     for i in indices:
@@ -516,7 +521,7 @@ class MonoEncoder(nn.Module):
   Attributes:
     embed_dim, depth, num_heads, mlp_ratio: ViT size (VIT_CONFIGS).
     layer_indices: returned layers, MVSAnywhere's (0, 2, 4, 5, 8, 11) for S and B.
-    scan_blocks: VisionTransformer.scan_blocks.
+    scan_blocks, remat: VisionTransformer.scan_blocks, .remat.
   Params: `vit` (a VisionTransformer).
   """
   embed_dim: int = 768
@@ -528,6 +533,7 @@ class MonoEncoder(nn.Module):
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
   scan_blocks: bool = False
+  remat: bool = False
 
   @nn.compact
   def __call__(self, images: Array) -> Tuple[List[Tuple[Array, Array]], Dict[str, Array]]:
@@ -547,7 +553,7 @@ class MonoEncoder(nn.Module):
     vit = VisionTransformer(self.embed_dim, self.depth, self.num_heads, self.mlp_ratio,
                             attention_impl=self.attention_impl, dtype=self.dtype,
                             param_dtype=self.param_dtype, scan_blocks=self.scan_blocks,
-                            name="vit")
+                            remat=self.remat, name="vit")
     feats, aux = vit(x, self.layer_indices, norm=True)
     aux["resized_image"] = x
     return feats, aux

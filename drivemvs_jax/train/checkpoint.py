@@ -317,14 +317,48 @@ class LoadReport:
             f"missing {len(self.missing)} (kept at init), unused {len(self.unused)}")
 
 
-def load_params(params: PyTree, path: PathLike, dont_load: Sequence[str] = ()
-                ) -> tuple[PyTree, LoadReport]:
+def _unflatten(flat: Mapping[str, Any]) -> dict[str, Any]:
+  tree: dict[str, Any] = {}
+  for key, value in flat.items():
+    *parents, leaf = key.split("/")
+    node = tree
+    for p in parents:
+      node = node.setdefault(p, {})
+    node[leaf] = value
+  return tree
+
+
+def in_model_layout(flat: Mapping[str, Any], model_config: Any) -> dict[str, Any]:
+  """Flat params in the transformer-block layout of `model_config` (its `scan_blocks`).
+
+  Converted weights are written per block (`.../blocks_{i}`), a `scan_blocks=True` model
+  holds runs of blocks stacked (`.../blocks_scan_{a}_{b}`); either loads into either.
+  """
+  from drivemvs_jax.convert import vit_dpt  # pylint: disable=g-import-not-at-top
+  tree = _unflatten(flat)
+  layout = {}
+  if model_config.get("scan_blocks", False):
+    for block_path, runs in vit_dpt.drivemvs_block_layout(model_config).items():
+      node = tree
+      for k in block_path:
+        node = node.get(k) if isinstance(node, Mapping) else None
+      if isinstance(node, Mapping):  # a file without that encoder leaves it alone
+        layout[block_path] = runs
+  return _flatten(vit_dpt.apply_block_layout(tree, layout))
+
+
+def load_params(params: PyTree, path: PathLike, dont_load: Sequence[str] = (),
+                model_config: Any = None) -> tuple[PyTree, LoadReport]:
   """`params` with every leaf found in the file replaced (same shape and dtype required).
 
   Leaves whose path matches a `dont_load` regex (`re.search`) keep their initial values, as
-  do leaves the file lacks. Shardings of the replaced leaves are those of `params`.
+  do leaves the file lacks. Shardings of the replaced leaves are those of `params`. With
+  `model_config`, the file's transformer blocks are first brought into that model's layout
+  (`in_model_layout`).
   """
   flat = read_params_file(path)
+  if model_config is not None:
+    flat = in_model_layout(flat, model_config)
   rxs = [re.compile(r) for r in dont_load]
   report = LoadReport([], [], [], [])
   seen = set()

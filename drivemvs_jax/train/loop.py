@@ -195,7 +195,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     state = fresh_state()
     if source.kind == "init_from":
       params, report = ckpt_lib.load_params(state.params, source.directory,
-                                             tuple(config.get("init_dont_load", ())))
+                                             tuple(config.get("init_dont_load", ())),
+                                             model_config=config.model)
       state = state.replace(params=params)
       _log.info("init_from %s: %s", source.directory, report.summary())
       for what in ("skipped", "missing", "unused"):

@@ -260,3 +260,24 @@ def test_mvsanywhere_weights_load_and_match_reference_at_init(scan):
                                err_msg=f"block{b:02d}")
     np.testing.assert_allclose(np.asarray(cls), ref[f"pass0/cv_encoder/block{b:02d}/cls_token"],
                                atol=1e-4, rtol=1e-5, err_msg=f"block{b:02d} cls")
+
+
+@pytest.mark.parametrize("chunk", [1, 2, 3])
+def test_chunked_masked_attention_equals_one_pass_with_gradients(chunk):
+  """Queries in chunks (lax.map, rematerialised; 7 rows do not divide into 2 or 3): the same
+  outputs and the same gradients for q, k and v as one pass, rows without keys 0."""
+  rng = np.random.default_rng(1)
+  q, k, v = (jnp.asarray(rng.normal(size=s).astype(np.float32)) for s in
+             [(2, 7, 2, 4), (2, 9, 2, 4), (2, 9, 2, 4)])
+  mask = rng.random((2, 1, 7, 9)) < 0.4
+  mask[0, 0, 3] = False
+  weights = jnp.asarray(rng.normal(size=(2, 7, 2, 4)).astype(np.float32))
+  loss = lambda c: lambda q, k, v: jnp.sum(weights * tcc.masked_attention(q, k, v, mask,
+                                                                          query_chunk=c))
+  one = jax.jit(jax.value_and_grad(loss(None), argnums=(0, 1, 2)))(q, k, v)
+  chunked = jax.jit(jax.value_and_grad(loss(chunk), argnums=(0, 1, 2)))(q, k, v)
+  out = jax.jit(lambda q, k, v: tcc.masked_attention(q, k, v, mask, query_chunk=chunk))(q, k, v)
+  np.testing.assert_array_equal(np.asarray(out[0, 3]), 0.0)
+  np.testing.assert_allclose(float(chunked[0]), float(one[0]), rtol=1e-6)
+  for got, want in zip(chunked[1], one[1]):
+    np.testing.assert_allclose(np.asarray(got), np.asarray(want), rtol=1e-5, atol=1e-6)

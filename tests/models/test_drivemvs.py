@@ -3,6 +3,7 @@ modality dropout, and the issue-5 memory check of the `full` config (compile onl
 import re
 
 import jax
+from jax import ad_checkpoint
 import jax.numpy as jnp
 import numpy as np
 import pytest
@@ -133,10 +134,8 @@ def test_prompts_matter_once_branches_are_awake(setup):
   assert np.abs(np.asarray(out["depth"]) - np.asarray(setup["out"]["depth"])).max() > 1e-4
 
 
-@pytest.fixture(scope="module")
-def grad_fn(setup):
-  """One compiled train-mode forward + backward: (loss, out), grads."""
-  model = setup["model"]
+def _train_loss(model):
+  """(params, rest, batch, key) -> (a scalar of the train-mode outputs, {depth, dropped flags})."""
 
   def loss(params, rest, batch, key):
     out, _ = model.apply({"params": params, **rest}, batch, train=True, rngs={"dropout": key},
@@ -145,7 +144,13 @@ def grad_fn(setup):
     return value, {"depth": out["depth"], "metric_dropped": out["aux"]["metric_dropped"],
                    "mono_dropped": out["aux"]["mono_dropped"]}
 
-  fn = jax.jit(jax.value_and_grad(loss, has_aux=True))
+  return loss
+
+
+@pytest.fixture(scope="module")
+def grad_fn(setup):
+  """One compiled train-mode forward + backward: (loss, out), grads."""
+  fn = jax.jit(jax.value_and_grad(_train_loss(setup["model"]), has_aux=True))
   # A key under which neither cue is dropped (B = 1), for the gradient checks.
   for seed in range(32):
     (_, aux), _ = fn(setup["init"]["params"], {"batch_stats": setup["init"]["batch_stats"]},
@@ -221,6 +226,71 @@ def test_modality_dropout(setup, grad_fn):
   assert np.abs(da - db).max() > 1e-4, f"dropout {fa} vs {fb} gave the same depth"
   with pytest.raises(ValueError, match="dropout"):
     setup["model"].apply(setup["awake"], setup["batch"], train=True, mutable=["batch_stats"])
+
+
+def _residual_bytes(loss, params, rest, batch, key, capsys) -> int:
+  """Bytes of the activations the backward pass of `loss` keeps (jax's own listing of its
+  residuals, without the parameters)."""
+  capsys.readouterr()
+  ad_checkpoint.print_saved_residuals(lambda p: loss(p, rest, batch, key)[0], params)
+  total = 0
+  for line in capsys.readouterr().out.splitlines():
+    # e.g. "f32[2,8,96] output of dot_general from ...": bits from the short dtype name.
+    found = re.match(r"([a-z]+)(\d*)\[([\d,]*)\] (?!from the argument)", line)
+    if found:
+      dims = [int(d) for d in found.group(3).split(",") if d]
+      total += int(np.prod(dims)) * max(1, int(found.group(2) or 8) // 8)
+  return total
+
+
+@pytest.mark.slow
+def test_remat_gives_the_same_loss_and_gradients_and_keeps_fewer_residuals(setup, grad_fn,
+                                                                            capsys):
+  fn, key = grad_fn
+  cfg = variants.model_config("test", remat=variants.REMAT_PARTS)
+  model = drivemvs.build_model(cfg)
+  # The same parameter tree: checkpoints and converted weights load either way.
+  from flax.core import meta  # pylint: disable=g-import-not-at-top
+  shapes = meta.unbox(jax.eval_shape(lambda: model.init(
+      {"params": jax.random.key(0), "dropout": jax.random.key(0)}, setup["batch"])))
+  want = {k: v.shape for k, v in _flat(setup["init"]).items()}
+  assert {k: v.shape for k, v in _flat(shapes).items()} == want
+  # With the zero-initialised branches awake every part's backward is exercised.
+  params = setup["awake"]["params"]
+  rest = {k: v for k, v in setup["awake"].items() if k != "params"}
+  (value, aux), grads = fn(params, rest, setup["batch"], key)
+  remat_fn = jax.jit(jax.value_and_grad(_train_loss(model), has_aux=True))
+  (value_r, aux_r), grads_r = remat_fn(params, rest, setup["batch"], key)
+  np.testing.assert_allclose(float(value_r), float(value), rtol=1e-4, atol=1e-5)
+  _close(aux_r["depth"], aux["depth"], rtol=1e-5, atol=1e-6)
+  flat, flat_r = _flat(grads), _flat(grads_r)
+  # Per leaf, relative to its norm; leaves whose true gradient is 0 (a bias before an instance
+  # norm) hold float32 noise, measured against the whole gradient's norm.
+  total = float(np.sqrt(sum(np.sum(np.square(np.asarray(g))) for g in flat.values())))
+  for k, g in flat.items():
+    g, g_r = np.asarray(g, np.float64), np.asarray(flat_r[k], np.float64)
+    err = float(np.linalg.norm(g_r - g))
+    assert err <= 1e-4 * float(np.linalg.norm(g)) + 1e-6 * total, (k, err, np.linalg.norm(g))
+  plain = _residual_bytes(_train_loss(setup["model"]), params, rest, setup["batch"], key,
+                          capsys)
+  rematted = _residual_bytes(_train_loss(model), params, rest, setup["batch"], key, capsys)
+  assert 0 < rematted < 0.7 * plain, (rematted, plain)
+
+
+def test_query_chunks_in_the_combiner_change_nothing(setup):
+  """combiner.query_chunk: SA_m, MaskSA_m and CA_m over chunks of 5 of the 24 tokens (the last
+  chunk padded) give the plain model's depth."""
+  cfg = variants.model_config("test")
+  cfg.combiner.query_chunk = 5
+  model = drivemvs.build_model(cfg)
+  out = jax.jit(lambda v, b: model.apply(v, b))(setup["awake"], setup["batch"])
+  _close(out["depth"], setup["out"]["depth"], rtol=1e-5, atol=1e-5)
+
+
+def test_unknown_remat_part_is_rejected(setup):
+  model = drivemvs.build_model(variants.model_config("test", remat=("mono", "vit")))
+  with pytest.raises(ValueError, match=r"model.remat: unknown parts \['vit'\]"):
+    jax.eval_shape(lambda: model.init({"params": jax.random.key(0)}, setup["batch"]))
 
 
 @pytest.mark.slow

@@ -8,6 +8,7 @@ other sizes); sizes are read from the file. The output and every intermediate ar
 import functools
 import pathlib
 
+import flax.linen as nn
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -206,3 +207,16 @@ def test_imagenet_normalize():
                              rtol=1e-6)
   with pytest.raises(ValueError, match="RGB"):
     me.imagenet_normalize(jnp.zeros((2, 4)))
+
+
+def test_max_pool_2x2_stride_1_against_numpy():
+  rng = np.random.default_rng(3)
+  x = rng.normal(size=(2, 5, 7, 3)).astype(np.float32)
+  want = np.max(np.stack([x[:, :-1, :-1], x[:, :-1, 1:], x[:, 1:, :-1], x[:, 1:, 1:]]), axis=0)
+  got = np.asarray(jax.jit(me.max_pool_2x2_stride_1)(x))
+  np.testing.assert_array_equal(got, want)
+  np.testing.assert_array_equal(got, np.asarray(nn.max_pool(x, (2, 2), strides=(1, 1))))
+  # Without ties each output's gradient goes to its argmax, as a reduce-window max.
+  g = np.asarray(jax.grad(lambda v: jnp.sum(me.max_pool_2x2_stride_1(v)))(x))
+  g_ref = np.asarray(jax.grad(lambda v: jnp.sum(nn.max_pool(v, (2, 2), strides=(1, 1))))(x))
+  np.testing.assert_array_equal(g, g_ref)

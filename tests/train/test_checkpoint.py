@@ -212,3 +212,44 @@ def test_restore_variables_reads_params_and_batch_stats_without_a_model(tmp_path
   np.testing.assert_array_equal(variables["batch_stats"]["bn"]["mean"], stats["bn"]["mean"])
   with pytest.raises(FileNotFoundError, match="no checkpoints"):
     checkpoint.restore_variables(tmp_path / "elsewhere")
+
+
+def test_init_from_loads_per_block_weights_into_a_scanned_model_and_back(tmp_path):
+  """Converted weights are written per block; `scan_blocks=True` models stack them: with the
+  model config, every leaf loads in either direction and the values are the stacked blocks."""
+  from flax.core import meta  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.models import drivemvs, variants  # pylint: disable=g-import-not-at-top
+
+  def params_of(scan):
+    cfg = variants.model_config("test", scan_blocks=scan)
+    model = drivemvs.build_model(cfg)
+    shapes = meta.unbox(jax.eval_shape(lambda: model.init(
+        {"params": jax.random.key(0), "dropout": jax.random.key(0)},
+        drivemvs.example_batch(cfg, image_hw=(64, 96)))))["params"]
+    return cfg, jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
+
+  rng = np.random.default_rng(0)
+  plain_cfg, plain = params_of(False)
+  scan_cfg, scanned = params_of(True)
+  plain = jax.tree.map(lambda x: rng.normal(size=x.shape).astype(x.dtype), plain)
+  flat = {optim.path_str(p): np.asarray(x)
+          for p, x in jax.tree_util.tree_flatten_with_path(plain)[0]}
+  np.savez(tmp_path / "per_block.npz", **flat)
+  new, report = checkpoint.load_params(scanned, tmp_path / "per_block.npz",
+                                       model_config=scan_cfg)
+  assert not report.missing and not report.unused, report.summary()
+  np.testing.assert_array_equal(
+      new["mono_encoder"]["vit"]["blocks_scan_0_5"]["mlp"]["fc1"]["kernel"][3],
+      plain["mono_encoder"]["vit"]["blocks_3"]["mlp"]["fc1"]["kernel"])
+  np.testing.assert_array_equal(new["combiner"]["blocks_scan_2_2"]["attn"]["qkv"]["bias"][0],
+                                plain["combiner"]["blocks_2"]["attn"]["qkv"]["bias"])
+  # Without the model config the layouts do not meet: every block would stay at its init.
+  _, blind = checkpoint.load_params(scanned, tmp_path / "per_block.npz")
+  assert any("blocks_scan_0_5" in k for k in blind.missing)
+  # And back: a scanned checkpoint into the per-block model.
+  flat = {optim.path_str(p): np.asarray(x)
+          for p, x in jax.tree_util.tree_flatten_with_path(new)[0]}
+  np.savez(tmp_path / "scanned.npz", **flat)
+  back, report = checkpoint.load_params(plain, tmp_path / "scanned.npz", model_config=plain_cfg)
+  assert not report.missing and not report.unused, report.summary()
+  _equal_trees(back, plain)
