@@ -262,36 +262,53 @@ def _flatten(tree: Mapping[str, Any], prefix: str = "") -> dict[str, Any]:
   return out
 
 
-def read_params_file(path: PathLike) -> dict[str, np.ndarray]:
-  """{'/'-joined param path: array} from `.npz`, `.safetensors` or an Orbax checkpoint.
+def read_params_file(path: PathLike, collection: str = "params") -> dict[str, np.ndarray]:
+  """{'/'-joined path: array} of one variable collection from `.npz`, `.safetensors` or Orbax.
 
-  Orbax: a step directory / checkpoint root / workdir (its `state.params`), or a directory
-  written by `ocp.StandardCheckpointer` holding a params tree. Flat files may use '/' or '.'
-  as separator; a leading 'params/' is dropped.
+  Orbax: a step directory / checkpoint root / workdir (its `state.<collection>`), or a
+  directory written by `ocp.StandardCheckpointer` holding a variables tree (`params`,
+  `batch_stats`, as `python -m drivemvs_jax.convert` writes) or a bare params tree. Flat
+  files may use '/' or '.' as separator; keys are `<collection>/...`, and unprefixed keys
+  count as params. A collection the file lacks reads as {}.
   """
   path = pathlib.Path(path)
+  if collection != "params":
+    if path.is_file():
+      prefix = f"{collection}/"
+      return {k[len(prefix):]: v for k, v in _read_flat_file(path).items()
+              if k.startswith(prefix)}
+    tree = _restore_tree(path)
+    found = tree.get(collection) if isinstance(tree, Mapping) else None
+    return {k: np.asarray(v) for k, v in _flatten(found or {}).items()}
   if path.is_file():
-    if path.suffix == ".npz":
-      with np.load(path, allow_pickle=False) as z:
-        flat = {k: np.asarray(z[k]) for k in z.files}
-    elif path.suffix == ".safetensors":
-      from safetensors.numpy import load_file  # pylint: disable=g-import-not-at-top
-      flat = dict(load_file(str(path)))
-    else:
-      raise ValueError(f"config.init_from: {path}: unsupported file '{path.suffix}'; expected "
-                       ".npz, .safetensors or an Orbax checkpoint directory")
-    out = {}
-    for k, v in flat.items():
-      k = k.replace(".", "/") if "/" not in k else k
-      out[k[len("params/"):] if k.startswith("params/") else k] = v
-    return out
-  try:
-    root, step = checkpoint_location(path)
-    tree = _restore_numpy(root / str(step) / "state")
-  except FileNotFoundError:
-    tree = _restore_numpy(path.absolute())
+    return {k[len("params/"):] if k.startswith("params/") else k: v
+            for k, v in _read_flat_file(path).items() if not k.startswith("batch_stats/")}
+  tree = _restore_tree(path)
   params = tree.get("params", tree) if isinstance(tree, Mapping) else tree
   return {k: np.asarray(v) for k, v in _flatten(params).items()}
+
+
+def _read_flat_file(path: pathlib.Path) -> dict[str, np.ndarray]:
+  """{'/'-joined key: array} of a `.npz` / `.safetensors` file ('.' separators become '/')."""
+  if path.suffix == ".npz":
+    with np.load(path, allow_pickle=False) as z:
+      flat = {k: np.asarray(z[k]) for k in z.files}
+  elif path.suffix == ".safetensors":
+    from safetensors.numpy import load_file  # pylint: disable=g-import-not-at-top
+    flat = dict(load_file(str(path)))
+  else:
+    raise ValueError(f"config.init_from: {path}: unsupported file '{path.suffix}'; expected "
+                     ".npz, .safetensors or an Orbax checkpoint directory")
+  return {(k.replace(".", "/") if "/" not in k else k): v for k, v in flat.items()}
+
+
+def _restore_tree(path: pathlib.Path) -> Any:
+  """The saved tree of an Orbax step / checkpoint root / workdir (its `state`) or directory."""
+  try:
+    root, step = checkpoint_location(path)
+    return _restore_numpy(root / str(step) / "state")
+  except FileNotFoundError:
+    return _restore_numpy(path.absolute())
 
 
 def _restore_numpy(directory: pathlib.Path) -> Any:
@@ -348,15 +365,16 @@ def in_model_layout(flat: Mapping[str, Any], model_config: Any) -> dict[str, Any
 
 
 def load_params(params: PyTree, path: PathLike, dont_load: Sequence[str] = (),
-                model_config: Any = None) -> tuple[PyTree, LoadReport]:
+                model_config: Any = None, collection: str = "params"
+                ) -> tuple[PyTree, LoadReport]:
   """`params` with every leaf found in the file replaced (same shape and dtype required).
 
   Leaves whose path matches a `dont_load` regex (`re.search`) keep their initial values, as
   do leaves the file lacks. Shardings of the replaced leaves are those of `params`. With
   `model_config`, the file's transformer blocks are first brought into that model's layout
-  (`in_model_layout`).
+  (`in_model_layout`). `collection="batch_stats"` loads BatchNorm statistics the same way.
   """
-  flat = read_params_file(path)
+  flat = read_params_file(path, collection)
   if model_config is not None:
     flat = in_model_layout(flat, model_config)
   rxs = [re.compile(r) for r in dont_load]

@@ -202,6 +202,12 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
       for what in ("skipped", "missing", "unused"):
         for p in getattr(report, what)[:50]:
           _log.info("init_from %s: %s", what, p)
+      if state.batch_stats:  # the matching encoder's BatchNorm statistics, when the file has them
+        stats, stats_report = ckpt_lib.load_params(
+            state.batch_stats, source.directory, tuple(config.get("init_dont_load", ())),
+            collection="batch_stats")
+        state = state.replace(batch_stats=stats)
+        _log.info("init_from %s batch_stats: %s", source.directory, stats_report.summary())
     else:
       _log.info("training from scratch")
 

@@ -253,3 +253,26 @@ def test_init_from_loads_per_block_weights_into_a_scanned_model_and_back(tmp_pat
   back, report = checkpoint.load_params(plain, tmp_path / "scanned.npz", model_config=plain_cfg)
   assert not report.missing and not report.unused, report.summary()
   _equal_trees(back, plain)
+
+
+def test_init_from_loads_batch_stats_of_a_converted_checkpoint(tmp_path):
+  """`python -m drivemvs_jax.convert` writes {params, batch_stats}: both collections load
+  (BatchNorm running statistics included); a params-only file leaves the statistics alone."""
+  from drivemvs_jax.convert import __main__ as convert_main  # pylint: disable=g-import-not-at-top
+  rng = np.random.default_rng(0)
+  variables = {"params": {"matching_encoder": {"bn1": {"scale": rng.random(4, np.float32)}}},
+               "batch_stats": {"matching_encoder": {"bn1": {
+                   "mean": rng.random(4, np.float32), "var": rng.random(4, np.float32)}}}}
+  out = convert_main.save_variables(tmp_path / "converted", variables)
+  zeros = lambda tree: jax.tree.map(np.zeros_like, tree)
+  params, report = checkpoint.load_params(zeros(variables["params"]), out)
+  _equal_trees(params, variables["params"])
+  stats, report = checkpoint.load_params(zeros(variables["batch_stats"]), out,
+                                         collection="batch_stats")
+  assert sorted(report.loaded) == ["matching_encoder/bn1/mean", "matching_encoder/bn1/var"]
+  _equal_trees(stats, variables["batch_stats"])
+  np.savez(tmp_path / "params_only.npz", **{"matching_encoder/bn1/scale": np.ones(4, np.float32)})
+  stats, report = checkpoint.load_params(zeros(variables["batch_stats"]),
+                                         tmp_path / "params_only.npz", collection="batch_stats")
+  assert not report.loaded and len(report.missing) == 2
+  _equal_trees(stats, zeros(variables["batch_stats"]))

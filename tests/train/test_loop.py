@@ -84,6 +84,23 @@ def test_run_writes_everything(run_a):
   assert (work / "checkpoints" / str(STEPS) / "data" / "process_0-of-1.json").exists()
 
 
+def test_init_from_a_run_loads_params_and_batch_stats(run_a, tmp_path, cache_dir):
+  """`config.init_from` = another run's workdir: every parameter and BatchNorm statistic
+  loads (nothing missing, nothing unused), and training starts at step 1."""
+  work_a, _ = run_a
+  work = tmp_path / "init_from"
+  logs = _run_subprocess(work, {"train.compilation_cache_dir": cache_dir, "train.num_steps": 1,
+                                "train.eval_every": 0, "init_from": str(work_a)})
+  loaded = re.search(r"init_from \S+: loaded (\d+), skipped 0 \(init_dont_load\), missing 0 "
+                     r"\(kept at init\), unused 0", logs[0])
+  assert loaded and int(loaded.group(1)) == len(_final_params(work_a, STEPS)), logs[0][-3000:]
+  stats = re.search(r"init_from \S+ batch_stats: loaded (\d+), skipped 0 \(init_dont_load\), "
+                    r"missing 0", logs[0])
+  assert stats and int(stats.group(1)) > 0, logs[0][-3000:]
+  train, _ = _metrics(work)
+  assert sorted(train) == [1]
+
+
 def test_second_invocation_resumes(run_a, tmp_path, cache_dir):
   import shutil
   work_a, _ = run_a
