@@ -14,6 +14,12 @@ def get_config(overrides=None):
   c.optim.schedules.matching.boundaries = (3,)
   c.optim.schedules.tcc.num_steps = 100
   c.optim.schedules.mono.num_steps = 100
+  # Reduction-order noise between 1 and 8 devices grows through the optimiser: with the
+  # paper's rates the losses differed by 2.5e-6 (relative) at step 3 and 1.06e-4 at step 9
+  # (Adam eps 1e-6 instead of 1e-8 did not change that). A fifth of the rates slows the
+  # growth so that 10 steps stay within the rtol 1e-4 the sharding test holds them to.
+  for group in ("matching", "tcc", "mono"):
+    c.optim.schedules[group].base_lr *= 0.2
   # Modality dropout draws per batch position; the pipeline's record sharding orders a global
   # batch differently for 1 and 2 processes, so the comparisons run without it.
   c.model.modality_dropout.metric = 0.0

@@ -74,8 +74,10 @@ def test_run_writes_everything(run_a):
     missing = [k for k in REQUIRED if k not in row]
     assert not missing, missing
     assert np.isfinite(row["loss"])
-  np.testing.assert_allclose(train[1]["lr/matching"], 1e-4, rtol=1e-6)
-  np.testing.assert_allclose(train[4]["lr/matching"], 1e-5, rtol=1e-6)   # boundary 3
+  base_lr = cfg["optim"]["schedules"]["matching"]["base_lr"]
+  assert base_lr == pytest.approx(2e-5)   # the paper's 1e-4 x 0.2 (loop_test_config)
+  np.testing.assert_allclose(train[1]["lr/matching"], base_lr, rtol=1e-6)
+  np.testing.assert_allclose(train[4]["lr/matching"], 0.1 * base_lr, rtol=1e-6)  # boundary 3
   assert len(evals) == 1 and evals[0]["step"] == STEPS
   assert all(k in evals[0] for k in ("eval/mae", "eval/abs_rel", "eval/tau"))
   assert (work / "pictures" / f"step_{STEPS:06d}_0.png").stat().st_size > 0
@@ -140,9 +142,17 @@ def test_exact_resume_after_sigkill(run_a, tmp_path, cache_dir):
   overrides = json.dumps({"train.compilation_cache_dir": cache_dir})
   save_step = random.choice([2, 4])
   _kill_at(work, overrides, save_step, random.uniform(0.0, 0.05))
+  # Orbax commits a step by renaming its temporary folder to the step number: what survived
+  # the kill (step 2's save may still have been finishing when step 4 was logged).
+  ckpt_dir = work / "checkpoints"
+  committed = sorted(int(p.name) for p in ckpt_dir.iterdir() if p.name.isdigit()) \
+      if ckpt_dir.is_dir() else []
   later = random.randint(save_step + 2, STEPS - 1)
-  log = _kill_at(work, overrides, later, random.uniform(0.0, 1.0))
-  assert any("resumed from" in l for l in log) or save_step == 2, "".join(log[-20:])
+  log = "".join(_kill_at(work, overrides, later, random.uniform(0.0, 1.0)))
+  if committed:
+    assert f"step {committed[-1]} (workdir)" in log, (committed, log[-3000:])
+  else:
+    assert "training from scratch" in log, log[-3000:]
   _run_subprocess(work, {"train.compilation_cache_dir": cache_dir})
   train_k, _ = _metrics(work)
   train_a, _ = _metrics(work_a)
