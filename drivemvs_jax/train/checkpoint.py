@@ -272,20 +272,19 @@ def read_params_file(path: PathLike, collection: str = "params") -> dict[str, np
   count as params. A collection the file lacks reads as {}.
   """
   path = pathlib.Path(path)
-  if collection != "params":
-    if path.is_file():
-      prefix = f"{collection}/"
-      return {k[len(prefix):]: v for k, v in _read_flat_file(path).items()
-              if k.startswith(prefix)}
-    tree = _restore_tree(path)
-    found = tree.get(collection) if isinstance(tree, Mapping) else None
-    return {k: np.asarray(v) for k, v in _flatten(found or {}).items()}
+  prefix = f"{collection}/"
   if path.is_file():
-    return {k[len("params/"):] if k.startswith("params/") else k: v
-            for k, v in _read_flat_file(path).items() if not k.startswith("batch_stats/")}
+    out = {}
+    for k, v in _read_flat_file(path).items():
+      if k.startswith(prefix):
+        out[k[len(prefix):]] = v
+      elif collection == "params" and not k.startswith("batch_stats/"):
+        out[k] = v
+    return out
   tree = _restore_tree(path)
-  params = tree.get("params", tree) if isinstance(tree, Mapping) else tree
-  return {k: np.asarray(v) for k, v in _flatten(params).items()}
+  bare = tree if collection == "params" else {}  # a bare params tree has no collection key
+  found = tree.get(collection, bare) if isinstance(tree, Mapping) else bare
+  return {k: np.asarray(v) for k, v in _flatten(found).items()}
 
 
 def _read_flat_file(path: pathlib.Path) -> dict[str, np.ndarray]:
@@ -334,25 +333,14 @@ class LoadReport:
             f"missing {len(self.missing)} (kept at init), unused {len(self.unused)}")
 
 
-def _unflatten(flat: Mapping[str, Any]) -> dict[str, Any]:
-  tree: dict[str, Any] = {}
-  for key, value in flat.items():
-    *parents, leaf = key.split("/")
-    node = tree
-    for p in parents:
-      node = node.setdefault(p, {})
-    node[leaf] = value
-  return tree
-
-
 def in_model_layout(flat: Mapping[str, Any], model_config: Any) -> dict[str, Any]:
   """Flat params in the transformer-block layout of `model_config` (its `scan_blocks`).
 
   Converted weights are written per block (`.../blocks_{i}`), a `scan_blocks=True` model
   holds runs of blocks stacked (`.../blocks_scan_{a}_{b}`); either loads into either.
   """
-  from drivemvs_jax.convert import vit_dpt  # pylint: disable=g-import-not-at-top
-  tree = _unflatten(flat)
+  from drivemvs_jax.convert import common, vit_dpt  # pylint: disable=g-import-not-at-top
+  tree = common.unflatten_tree({tuple(k.split("/")): v for k, v in flat.items()})
   layout = {}
   if model_config.get("scan_blocks", False):
     for block_path, runs in vit_dpt.drivemvs_block_layout(model_config).items():
