@@ -64,6 +64,8 @@ def main(argv=None) -> int:
   parser.add_argument("--json", help="also write the row as JSON to this file ('-': stdout)")
   args = parser.parse_args(argv)
   from bench import __main__ as bench_main  # pylint: disable=g-import-not-at-top
+  from bench import common  # pylint: disable=g-import-not-at-top
+  gb = lambda x: "?" if x is None else f"{common.gb(x):.2f}"
   config = bench_main._load_config(args.config)  # pylint: disable=protected-access
   for item in args.set:
     key, sep, text = item.partition("=")
@@ -75,8 +77,8 @@ def main(argv=None) -> int:
          "remat": list(config.model.get("remat", ())), **measure(config)}
   print(f"{args.config} {' '.join(args.set)}: T={row['frames']} batch {row['batch']} "
         f"remat {row['remat']}: compile {row['compile_s']:.0f} s, {row['gflop']:.0f} GFLOP, "
-        f"state+batch {common_gb(row.get('argument_bytes'))} GB, temporaries "
-        f"{common_gb(row.get('temp_bytes'))} GB, peak {common_gb(row.get('peak_bytes'))} GB",
+        f"state+batch {gb(row.get('argument_bytes'))} GB, temporaries "
+        f"{gb(row.get('temp_bytes'))} GB, peak {gb(row.get('peak_bytes'))} GB",
         flush=True)
   if args.json == "-":
     print(json.dumps(row))
@@ -84,10 +86,6 @@ def main(argv=None) -> int:
     with open(args.json, "w", encoding="utf-8") as f:
       json.dump(row, f, indent=1)
   return 0
-
-
-def common_gb(x) -> str:
-  return "?" if x is None else f"{x / 1e9:.2f}"
 
 
 if __name__ == "__main__":
