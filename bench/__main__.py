@@ -119,39 +119,24 @@ def forward_row(variant: str, image_hw, sources: int, frames: int, dtype: str,
 
 
 def _train_step_parts(config, batch: dict[str, np.ndarray], abstract: bool = False):
-  """The training loop's jitted step, sharded state and batch for `config` (train/loop.py's
-  construction without data, checkpoints or logging): (step, state, device batch, mesh).
+  """The training loop's jitted step, sharded state and batch for `config`
+  (`train.builder.build_training`, without data, checkpoints or logging):
+  (step, state, device batch, mesh).
 
   With `abstract`, state and batch are ShapeDtypeStructs on their shardings (to lower and
   compile the step without initialising anything)."""
-  import flax.linen as nn  # pylint: disable=g-import-not-at-top
-  from drivemvs_jax.models import drivemvs  # pylint: disable=g-import-not-at-top
-  from drivemvs_jax.train import optim  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.train import builder  # pylint: disable=g-import-not-at-top
   from drivemvs_jax.train import sharding as sharding_lib  # pylint: disable=g-import-not-at-top
-  from drivemvs_jax.train import state as state_lib  # pylint: disable=g-import-not-at-top
-  from drivemvs_jax.train import step as step_lib  # pylint: disable=g-import-not-at-top
   mesh = sharding_lib.make_mesh(config.mesh)
-  rules = sharding_lib.normalize_rules(config.get("sharding_rules"))
-  model = drivemvs.build_model(config.model)
-  one = {k: v[:1] for k, v in batch.items()}
-  model_init = lambda rng: drivemvs.init_variables(model, one, rng)
-  rng = jax.random.PRNGKey(0)
-  boxed = jax.eval_shape(model_init, rng)
-  tx, lr_fns = optim.build_optimizer(config.optim, nn.meta.unbox(boxed["params"]),
-                                     total_steps=int(config.train.num_steps))
-  abstract, names = state_lib.abstract_train_state(model_init, tx, rng, abstract_variables=boxed)
-  shardings = sharding_lib.state_shardings(abstract, mesh, rules, param_names=names)
-  step = sharding_lib.jit_train_step(
-      step_lib.make_train_step(step_lib.model_loss_fn(model, config.loss), tx, lr_fns),
-      shardings, mesh)
+  training = builder.build_training(config, batch, mesh, rng=jax.random.PRNGKey(0))
   if abstract:
-    on = lambda x, s: jax.ShapeDtypeStruct(x.shape, x.dtype, sharding=s)
     batch_sharding = sharding_lib.batch_sharding(mesh)
-    return (step, jax.tree.map(on, abstract, shardings),
-            {k: on(np.asarray(v), batch_sharding) for k, v in batch.items()}, mesh)
-  init = jax.jit(lambda r: state_lib.init_state(model_init(r), tx, r),
-                 in_shardings=sharding_lib.replicated(mesh), out_shardings=shardings)
-  return step, init(rng), sharding_lib.shard_batch(batch, mesh), mesh
+    device_batch = {k: jax.ShapeDtypeStruct(np.shape(v), np.asarray(v).dtype,
+                                            sharding=batch_sharding)
+                    for k, v in batch.items()}
+    return training.train_step, training.abstract_state(), device_batch, mesh
+  return (training.train_step, training.init_state(), sharding_lib.shard_batch(batch, mesh),
+          mesh)
 
 
 def train_row(config_name: str, batch_size: int, repeats: int) -> dict[str, Any]:

@@ -481,9 +481,15 @@ def total_loss(outputs: Mapping[str, Any], batch: Mapping[str, Any],
   if "sky_logits" in outputs and outputs["sky_logits"] and "sky" in batch:
     sky_term, _ = sky_loss(outputs["sky_logits"], batch["sky"], batch.get("sky_valid"))
 
-  spatial = (cfg.depth_weight * depth_term + cfg.grad_weight * grad_term
-             + cfg.normals_weight * normals_term)
-  loss = cfg.alpha * spatial + cfg.beta * temporal_term + cfg.sky_weight * sky_term
+  # A term whose weight is zero is logged but left out of the loss: `0 * term` would still
+  # run its whole backward pass (with the default sky_weight 0: the sky heads' and their
+  # full-resolution logits'), and a NaN inside it would still reach the gradients.
+  weighted = [(cfg.alpha * cfg.depth_weight, depth_term),
+              (cfg.alpha * cfg.grad_weight, grad_term),
+              (cfg.alpha * cfg.normals_weight, normals_term),
+              (cfg.beta, temporal_term), (cfg.sky_weight, sky_term)]
+  loss = jnp.asarray(sum(weight * term for weight, term in weighted if weight != 0),
+                     jnp.float32)
   terms = {
       "loss": loss,
       "depth": depth_term,

@@ -412,6 +412,28 @@ def test_total_loss_gradients_finite_with_holes(loss_and_grad):
   assert float(jnp.sum(jnp.abs(grads["log_depth_scales"][1]))) > 0
 
 
+def test_zero_weighted_terms_are_logged_but_not_differentiated():
+  """sky_weight 0 (the default): the sky term is reported, yet neither its value nor its
+  gradient reaches the loss: NaN sky logits leave loss and gradients finite, and the sky
+  logits get no gradient at all (no backward pass through the sky heads)."""
+  cfg = losses.default_loss_config()
+  assert cfg.sky_weight == 0.0
+  fn = jax.jit(jax.value_and_grad(lambda o, b: losses.total_loss(o, b, cfg), has_aux=True))
+  batch = make_batch(seed=14)
+  outputs = make_outputs(batch["depth"] * 1.1 + 0.2)
+  outputs["sky_logits"] = [jnp.full_like(outputs["depth"], jnp.nan)]
+  (loss, terms), grads = fn(outputs, batch)
+  assert np.isnan(float(terms["sky"]))          # logged as it is (the NaN guard sees it)
+  expected = terms["depth"] + terms["grad"] + terms["normals"] + terms["temporal"]
+  np.testing.assert_allclose(float(loss), float(expected), rtol=1e-6)
+  assert float(jnp.max(jnp.abs(grads["sky_logits"][0]))) == 0.0
+  assert all(bool(jnp.all(jnp.isfinite(g))) for g in jax.tree.leaves(grads["log_depth_scales"]))
+  cfg.sky_weight = 0.1                          # weighted: the NaN reaches the loss
+  (loss, _), _ = jax.jit(jax.value_and_grad(lambda o, b: losses.total_loss(o, b, cfg),
+                                            has_aux=True))(outputs, batch)
+  assert np.isnan(float(loss))
+
+
 def test_total_loss_rejects_bad_batch():
   batch = make_batch()
   outputs = make_outputs(batch["depth"] + 1.0)

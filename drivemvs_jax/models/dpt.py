@@ -72,7 +72,8 @@ class DPTHead(nn.Module):
     temporal_layer: optional factory; see the module docstring.
     in_channels: token width C; None accepts any (it is read from the tokens).
     remat: rematerialise the temporal layers, fusion blocks and output heads in the backward
-      pass (the full-resolution head activations dominate the decoder's training memory).
+      pass, the output heads one frame at a time (`temporal_ctx.num_frames`): their
+      full-resolution activations dominate the decoder's training memory.
   Params: projects_{0..3}, resize_layers_{0,1,3}, layer{1..4}_rn, refinenet{1..4},
     output_convs_{0..3}, sky_convs_{0..3} [, temporal_{0..3}].
   """
@@ -172,17 +173,25 @@ class DPTHead(nn.Module):
     for i, x in enumerate(paths, start=1):
       aux[f"path_{i}"] = x
 
-    # Heads.
+    # Heads. With remat they run one frame at a time: their full-resolution activations are
+    # the decoder's largest training memory.
+    num_frames = getattr(temporal_ctx, "num_frames", 1) if temporal_ctx is not None else 1
+
+    def run_head(module, x):
+      if not self.remat:
+        return module(x)
+      return layers.call_per_frame_remat(module, x, num_frames)
+
     out: Dict[str, List[Array]] = {"depth_logits": []}
     if self.sky_heads:
       out["sky_logits"] = []
     for i, x in enumerate(paths):
       head = lambda name: OutputHead(self.features, self.head_scale(i), self.head_hidden,
                                      name=name, **kw)
-      logits, up = layers.call_remat(self.remat, head(f"output_convs_{i}"), x)
+      logits, up = run_head(head(f"output_convs_{i}"), x)
       aux[f"output_convs_{i}_upsampled"] = up
       out["depth_logits"].append(logits[..., 0])
       if self.sky_heads:
-        sky, _ = layers.call_remat(self.remat, head(f"sky_convs_{i}"), x)
+        sky, _ = run_head(head(f"sky_convs_{i}"), x)
         out["sky_logits"].append(sky[..., 0])
     return out, aux

@@ -235,7 +235,7 @@ class DriveMVS(nn.Module):
                        f"{depth_range_mode!r}")
     if cfg.prompt_encoder.enabled:
       # The prompts are encoded once, with the clip's range (not re-encoded per pass).
-      metric_tokens, metric_valid = self.prompt_encoder(prompt[:, 0], ranges)
+      metric_tokens, metric_valid = self.prompt_encoder(prompt[:, 0], ranges, num_frames=t)
 
     unflat = lambda x: x.reshape((b, t) + x.shape[1:])
     pass_inputs = dict(feats=feats, ref_invK=ref_invK, src_K=src_K, src_T_ref=src_T_ref,

@@ -60,6 +60,31 @@ def call_remat(enabled: bool, module: nn.Module, *args: Any, **static_kwargs: An
   return nn.remat(lambda mdl, *a: mdl(*a, **static_kwargs))(module, *args)
 
 
+def call_per_frame_remat(module: nn.Module, x: Any, num_frames: int,
+                         fn: Optional[Callable[[nn.Module, Any], Any]] = None) -> Any:
+  """`fn(module, x)` (default `module(x)`) for x `[B*T, ...]` (a pytree), one frame index at a
+  time, each rematerialised.
+
+  For per-image computations (no interaction across B or T) with large activations: `nn.scan`
+  over T with the parameters broadcast, so only one frame's activations are live, forward or
+  backward (the full-resolution output heads: 0.3 GB per frame and tensor at 640x480). B, the
+  axis batches are sharded over, stays whole in every step. Same parameters and outputs as
+  `fn(module, x)`.
+  """
+  fn = fn or (lambda mdl, inputs: mdl(inputs))
+  bt = jax.tree.leaves(x)[0].shape[0]
+  if num_frames <= 1:
+    return nn.remat(fn)(module, x)
+  if bt % num_frames:
+    raise ValueError(f"call_per_frame_remat: leading axis {bt} is not B*T with T={num_frames}")
+  frames = jax.tree.map(lambda a: a.reshape((bt // num_frames, num_frames) + a.shape[1:]), x)
+  step = lambda mdl, carry, xt: (carry, fn(mdl, xt))
+  scan = nn.scan(nn.remat(step), variable_broadcast="params", split_rngs={"params": False},
+                 in_axes=1, out_axes=1, length=num_frames)
+  _, ys = scan(module, None, frames)
+  return jax.tree.map(lambda y: y.reshape((bt,) + y.shape[2:]), ys)
+
+
 def partitioned(init: Initializer, axes: Optional[Sequence[Optional[str]]]) -> Initializer:
   """Wraps `init` so its parameter carries logical axis names (no-op when axes is None)."""
   if axes is None:

@@ -59,12 +59,14 @@ def masked_max_pool_2x2(features: Array, valid: Array) -> tuple[Array, Array]:
   block_valid = valid.reshape(b, h // 2, 2, w // 2, 2).transpose(0, 1, 3, 2, 4)
   block_valid = block_valid.reshape(b, h // 2, w // 2, 4)
   masked = jnp.where(block_valid[..., None], blocks, -jnp.inf)
-  # The maximum is gathered at its argmax (the first on ties, as PyTorch's max-pool), so the
+  # The maximum is selected at its argmax (the first on ties, as PyTorch's max-pool), so the
   # gradient goes to exactly one position. `jnp.max`'s gradient finds the position again by
   # `input == max`, which fails under jit when XLA recomputes the input in another fusion with
-  # other rounding (exact erf-GELU): it lost a tenth of this encoder's gradient.
-  argmax = jnp.argmax(masked, axis=3, keepdims=True)
-  pooled = jnp.take_along_axis(masked, argmax, axis=3)[:, :, :, 0]
+  # other rounding (exact erf-GELU): it lost a tenth of this encoder's gradient. A one-hot
+  # select rather than a gather: the gather's gradient is a scatter-add with five int32
+  # indices per element (0.3 GB at 640x480, T=4 for stage 0 alone).
+  first_max = jnp.argmax(masked, axis=3, keepdims=True) == jnp.arange(4)[:, None]
+  pooled = jnp.sum(jnp.where(first_max, masked, 0.0), axis=3)
   pooled_valid = jnp.any(block_valid, axis=-1)
   pooled = jnp.where(pooled_valid[..., None], pooled, 0.0)
   return pooled.astype(features.dtype), pooled_valid
@@ -125,8 +127,8 @@ class PromptEncoder(nn.Module):
     embed_dim: combiner width C (divisible by 4 for the 2-D sin-cos embedding).
     stage_channels: widths of the four stages (each halves H and W).
     num_groups: GroupNorm groups in the ConvBlocks (gcd(num_groups, width): always defined).
-    remat: rematerialise the ConvBlocks in the backward pass (the full-resolution first stage
-      dominates the encoder's training memory).
+    remat: rematerialise the stages in the backward pass, one frame at a time (the
+      full-resolution first stage dominates the encoder's training memory).
     dtype: compute dtype (params stay float32).
   """
   embed_dim: int
@@ -137,7 +139,8 @@ class PromptEncoder(nn.Module):
 
   @nn.compact
   def __call__(self, prompt: Array, depth_range: Array,
-               prompt_valid: Array | None = None) -> tuple[Array, Array]:
+               prompt_valid: Array | None = None, num_frames: int = 1
+               ) -> tuple[Array, Array]:
     """Encodes prompts.
 
     Args:
@@ -145,6 +148,9 @@ class PromptEncoder(nn.Module):
       depth_range: [B,2] float32 (d_min, d_max) per row of `prompt`.
       prompt_valid: optional [B,H,W] bool; default `prompt > 0`. Pixels are used only where
         it is True and the prompt is finite and positive.
+      num_frames: T when the rows are B*T frames of clips (b-major): with `remat` the stages
+        run one frame index at a time (`layers.call_per_frame_remat`). Results do not depend
+        on it.
 
     Returns:
       tokens [B,L,C] with L = (H/16)*(W/16) row-major (zero where the mask is False), and
@@ -174,12 +180,13 @@ class PromptEncoder(nn.Module):
     x = jnp.concatenate([logit[..., None], valid[..., None].astype(jnp.float32), coords],
                         axis=-1).astype(self.dtype)
 
-    pool = jax.checkpoint(masked_max_pool_2x2) if self.remat else masked_max_pool_2x2
+    stage = lambda block, inputs: masked_max_pool_2x2(block(inputs[0]), inputs[1])
     for i, width in enumerate(self.stage_channels):
-      x = layers.call_remat(self.remat,
-                            ConvBlock(width, self.num_groups, dtype=self.dtype, name=f"stage{i}"),
-                            x)
-      x, valid = pool(x, valid)
+      block = ConvBlock(width, self.num_groups, dtype=self.dtype, name=f"stage{i}")
+      if self.remat:
+        x, valid = layers.call_per_frame_remat(block, (x, valid), num_frames, stage)
+      else:
+        x, valid = stage(block, (x, valid))
 
     x = _conv(self.embed_dim, 1, "proj", self.dtype)(x)
     gh, gw = h // factor, w // factor

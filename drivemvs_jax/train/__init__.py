@@ -5,5 +5,6 @@
   state       TrainState, create_train_state
   checkpoint  Checkpointer (state + Grain iterator + config), resolve_init, load_params
   step        train_step / make_train_step, make_eval_step
+  builder     build_training(config, batch_shapes, mesh): the step the loop and bench share
   loop        train_and_evaluate(config, workdir)
 """

@@ -1,8 +1,8 @@
 """The training loop: `train_and_evaluate(config, workdir)`, one readable function.
 
-Sections (big_vision style): logging -> distributed init -> mesh -> data -> model & optimizer
--> shardings -> resume -> step functions -> evals -> loop. Everything the loop writes lives in
-the workdir:
+Sections (big_vision style): logging -> distributed init -> mesh -> data -> model, optimizer,
+shardings and train step (`builder.build_training`) -> resume -> evals -> loop. Everything the
+loop writes lives in the workdir:
 
   W/config.json                the config of the run
   W/metrics.jsonl              one JSON object per logged step (train) or eval
@@ -29,14 +29,13 @@ from typing import Any, Mapping
 
 import flax.linen as nn
 import jax
-import jax.numpy as jnp
 import ml_collections
 import numpy as np
 
 from drivemvs_jax import batch as batch_lib
 from drivemvs_jax import data as data_lib
 from drivemvs_jax import visualize
-from drivemvs_jax.models import drivemvs
+from drivemvs_jax.train import builder
 from drivemvs_jax.train import checkpoint as ckpt_lib
 from drivemvs_jax.train import optim
 from drivemvs_jax.train import sharding as sharding_lib
@@ -49,21 +48,6 @@ EVAL_METRICS = ("mae", "abs_rel", "tau")
 
 class NonFiniteError(FloatingPointError):
   """Raised when a step's loss, a loss term or the gradient norm is NaN/Inf."""
-
-
-def _init_batch(shapes: Mapping[str, Any]) -> dict[str, jax.Array]:
-  """A valid one-clip batch of the given shapes, built inside jit (no large constants)."""
-  out = {}
-  for key, x in shapes.items():
-    shape, dtype = (1,) + tuple(x.shape[1:]), x.dtype
-    if key in (batch_lib.K, batch_lib.CAM_T_WORLD):
-      # Identity intrinsics / poses: invertible, and parameter shapes do not depend on values.
-      out[key] = jnp.broadcast_to(jnp.eye(shape[-1], dtype=dtype), shape)
-    elif key == batch_lib.DEPTH_RANGE:
-      out[key] = jnp.broadcast_to(jnp.asarray([1.0, 100.0], dtype), shape)
-    else:
-      out[key] = jnp.ones(shape, dtype)
-  return out
 
 
 class _MetricWriter:
@@ -136,7 +120,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
 
   # -------------------------------------------------------------------------------- mesh
   mesh = sharding_lib.make_mesh(config.mesh)
-  rules = sharding_lib.normalize_rules(config.get("sharding_rules"))
   _log.info("mesh %s", dict(mesh.shape))
 
   # -------------------------------------------------------------------------------- data
@@ -151,31 +134,16 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
   batch_lib.validate_batch(peek, require_depth=True)
   shapes = {k: jax.ShapeDtypeStruct(v.shape, v.dtype) for k, v in peek.items()}
 
-  # ----------------------------------------------------------------- model & optimizer
-  model = drivemvs.build_model(config.model)
-  model_init = lambda rng: drivemvs.init_variables(model, _init_batch(shapes), rng)
+  # ------------------------------------------- model, optimizer, shardings, train step
+  training = builder.build_training(config, shapes, mesh, rng=jax.random.PRNGKey(seed))
   num_steps = int(tcfg.num_steps)
-  rng = jax.random.PRNGKey(seed)
-  boxed = jax.eval_shape(model_init, rng)
-  tx, lr_fns = optim.build_optimizer(config.optim, nn.meta.unbox(boxed["params"]),
-                                     total_steps=num_steps)
-  for name, size in optim.group_sizes(config.optim, nn.meta.unbox(boxed["params"])).items():
-    _log.info("param group %-10s %10d values, lr(0)=%.3g", name, size, float(lr_fns[name](0)))
-
-  # -------------------------------------------------------------------------- shardings
-  abstract, names = state_lib.abstract_train_state(model_init, tx, rng,
-                                                    abstract_variables=boxed)
-  shardings = sharding_lib.state_shardings(
-      abstract, mesh, rules, param_names=names,
-      fsdp_min_size=int(tcfg.get("fsdp_min_size", sharding_lib.DEFAULT_FSDP_MIN_SIZE)))
-  for line in sharding_lib.describe_shardings(shardings.params):
+  params_abstract = nn.meta.unbox(training.boxed_params)
+  for name, size in optim.group_sizes(config.optim, params_abstract).items():
+    _log.info("param group %-10s %10d values, lr(0)=%.3g", name, size,
+              float(training.lr_fns[name](0)))
+  for line in sharding_lib.describe_shardings(training.shardings.params):
     _log.info("sharded %s", line)
-  target = state_lib.abstract_with_shardings(abstract, shardings)
-
-  def fresh_state():
-    init = jax.jit(lambda r: state_lib.init_state(model_init(r), tx, r),
-                   in_shardings=sharding_lib.replicated(mesh), out_shardings=shardings)
-    return init(rng)
+  target = training.abstract_state()
 
   # ----------------------------------------------------------------------------- resume
   ckpt = ckpt_lib.Checkpointer(workdir / ckpt_lib.CHECKPOINT_SUBDIR,
@@ -192,7 +160,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     _log.info("resumed from %s step %d (%s)%s", source.directory, source.step, source.kind,
               "" if has_data else " without data iterator state")
   else:
-    state = fresh_state()
+    state = training.init_state()
     if source.kind == "init_from":
       params, report = ckpt_lib.load_params(state.params, source.directory,
                                              tuple(config.get("init_dont_load", ())),
@@ -212,14 +180,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
       _log.info("training from scratch")
 
   # ---------------------------------------------------------------------- step functions
-  train_step = sharding_lib.jit_train_step(
-      step_lib.make_train_step(step_lib.model_loss_fn(model, config.loss), tx, lr_fns),
-      shardings, mesh)
-  var_shardings = {"params": shardings.params}
-  if abstract.batch_stats:
-    var_shardings["batch_stats"] = shardings.batch_stats
-  eval_step = jax.jit(step_lib.make_eval_step(model),
-                      in_shardings=(var_shardings, sharding_lib.batch_sharding(mesh)),
+  train_step = training.train_step
+  eval_step = jax.jit(step_lib.make_eval_step(training.model),
+                      in_shardings=(training.variable_shardings(),
+                                    sharding_lib.batch_sharding(mesh)),
                       out_shardings=sharding_lib.replicated(mesh))
   writer = _MetricWriter(workdir, bool(tcfg.get("tensorboard", False)))
 

@@ -66,6 +66,30 @@ def test_masked_max_pool_against_numpy():
   assert not want_valid[0, 0, 0] and np.all(np.asarray(got)[0, 0, 0] == 0)
 
 
+def test_masked_max_pool_gradient_goes_to_the_first_valid_maximum():
+  """d sum(pool) / dx is one-hot at the first maximum (row-major in the window) among the
+  valid positions, as PyTorch's max-pool; all-invalid windows get no gradient."""
+  rng = np.random.default_rng(2)
+  x = rng.normal(size=(1, 4, 6, 3)).astype(np.float32)
+  x[0, 0, 1] = x[0, 1, 0] = 9.0                # a tie in window (0, 0): (0, 1) comes first
+  valid = rng.random((1, 4, 6)) < 0.6
+  valid[0, :2, :2] = True
+  valid[0, 2:, 4:] = False                     # window (1, 2) all invalid
+  grad = jax.jit(jax.grad(lambda f: jnp.sum(pe.masked_max_pool_2x2(f, jnp.asarray(valid))[0])))(
+      jnp.asarray(x))
+  want = np.zeros_like(x)
+  for i in range(2):
+    for j in range(3):
+      win = valid[0, 2 * i:2 * i + 2, 2 * j:2 * j + 2].reshape(-1)
+      vals = x[0, 2 * i:2 * i + 2, 2 * j:2 * j + 2].reshape(4, 3)
+      for c in range(3):
+        if win.any():
+          k = int(np.argmax(np.where(win, vals[:, c], -np.inf)))
+          want[0, 2 * i + k // 2, 2 * j + k % 2, c] = 1.0
+  np.testing.assert_array_equal(np.asarray(grad), want)
+  assert want[0, 0, 1].sum() == 3 and want[0, 1, 0].sum() == 0
+
+
 def test_token_mask_and_zeroed_invalid_tokens():
   prompt, valid = _prompts()
   tokens, token_valid = _apply(_params(), prompt, DEPTH_RANGE, valid)
@@ -142,3 +166,28 @@ def test_bad_shapes_raise():
     ENCODER.apply(params, np.zeros((1, 24, 48), np.float32), DEPTH_RANGE[:1])
   with pytest.raises(ValueError, match="depth_range"):
     ENCODER.apply(params, np.zeros((1, 32, 48), np.float32), DEPTH_RANGE)
+
+
+def test_remat_one_frame_at_a_time_changes_nothing():
+  """remat with the rows as B*T = 1*3 frames (stages scanned over T): the same parameter tree
+  (it loads the plain encoder's params), tokens and gradients."""
+  prompt, valid = _prompts()
+  params = _params()
+  remat = pe.PromptEncoder(embed_dim=EMBED, stage_channels=(8, 8, 16, 16), num_groups=4,
+                           remat=True)
+  shapes = jax.eval_shape(lambda: nn.meta.unbox(remat.init(
+      INIT_KEY, prompt, DEPTH_RANGE, valid, num_frames=3)))
+  assert jax.tree.map(lambda a: a.shape, shapes) == jax.tree.map(lambda a: a.shape, params)
+
+  def loss(module, p, **kw):
+    tok, tok_valid = module.apply(p, prompt, DEPTH_RANGE, valid, **kw)
+    return jnp.sum(jnp.sin(tok)), (tok, tok_valid)
+
+  g0, (t0, v0) = jax.jit(jax.grad(functools.partial(loss, ENCODER), has_aux=True))(params)
+  g1, (t1, v1) = jax.jit(jax.grad(functools.partial(loss, remat, num_frames=3),
+                                  has_aux=True))(params)
+  np.testing.assert_allclose(np.asarray(t1), np.asarray(t0), rtol=1e-5, atol=1e-5)
+  np.testing.assert_array_equal(np.asarray(v1), np.asarray(v0))
+  for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g0)):   # float32 noise per leaf norm
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    assert np.linalg.norm(a - b) <= 1e-5 * np.linalg.norm(b) + 1e-7, np.linalg.norm(a - b)
