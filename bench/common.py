@@ -36,7 +36,10 @@ def time_compiled(compiled, *args, warmup: int = 1, repeats: int = 5) -> dict[st
 
 
 def flops(compiled) -> float:
-  """FLOPs of one call from XLA's cost analysis (0 if the backend does not report them)."""
+  """FLOPs of one call from XLA's cost analysis (0 if the backend does not report them).
+
+  XLA counts a while loop's body once, whatever its trip count: for programs with `lax.scan`
+  / `lax.map` (scanned ViT blocks, plane or query chunks) this is a lower bound."""
   analysis = compiled.cost_analysis()
   if isinstance(analysis, (list, tuple)):
     analysis = analysis[0] if analysis else {}

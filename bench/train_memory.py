@@ -76,7 +76,8 @@ def main(argv=None) -> int:
          "frames": config.data.frames_per_clip, "batch": config.train.batch_size,
          "remat": list(config.model.get("remat", ())), **measure(config)}
   print(f"{args.config} {' '.join(args.set)}: T={row['frames']} batch {row['batch']} "
-        f"remat {row['remat']}: compile {row['compile_s']:.0f} s, {row['gflop']:.0f} GFLOP, "
+        f"remat {row['remat']}: compile {row['compile_s']:.0f} s, "
+        f"{row['gflop']:.0f} GFLOP (loop bodies counted once), "
         f"state+batch {gb(row.get('argument_bytes'))} GB, temporaries "
         f"{gb(row.get('temp_bytes'))} GB, peak {gb(row.get('peak_bytes'))} GB",
         flush=True)

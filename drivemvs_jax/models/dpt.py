@@ -175,7 +175,7 @@ class DPTHead(nn.Module):
 
     # Heads. With remat they run one frame at a time: their full-resolution activations are
     # the decoder's largest training memory.
-    num_frames = getattr(temporal_ctx, "num_frames", 1) if temporal_ctx is not None else 1
+    num_frames = getattr(temporal_ctx, "num_frames", 1)
 
     def run_head(module, x):
       if not self.remat:
