@@ -52,19 +52,16 @@ class Training:
   mesh: Mesh
   tx: optax.GradientTransformation
   lr_fns: Mapping[str, Callable[[Any], Any]]
-  abstract: state_lib.TrainState          # ShapeDtypeStructs, no shardings
+  abstract: state_lib.TrainState          # ShapeDtypeStructs (unboxed params), no shardings
   shardings: state_lib.TrainState         # NamedSharding per leaf
   train_step: Callable[..., Any]          # jitted (state, global batch) -> (state, metrics)
   model_init: Callable[[jax.Array], Mapping[str, PyTree]]
-  boxed_params: PyTree                    # abstract params with their logical axis names
   rng: jax.Array
 
   def init_state(self) -> state_lib.TrainState:
     """A fresh state (params from `rng`), initialised directly into its shardings."""
-    init = jax.jit(lambda r: state_lib.init_state(self.model_init(r), self.tx, r),
-                   in_shardings=sharding_lib.replicated(self.mesh),
-                   out_shardings=self.shardings)
-    return init(self.rng)
+    return state_lib.init_into_shardings(self.model_init, self.tx, self.rng, self.mesh,
+                                         self.shardings)
 
   def abstract_state(self) -> state_lib.TrainState:
     """ShapeDtypeStructs on the state's shardings (restore target, compile-only input)."""
@@ -109,4 +106,4 @@ def build_training(config: ml_collections.ConfigDict, batch_shapes: Mapping[str,
       shardings, mesh)
   return Training(model=model, mesh=mesh, tx=tx, lr_fns=lr_fns, abstract=abstract,
                   shardings=shardings, train_step=train_step, model_init=model_init,
-                  boxed_params=boxed["params"], rng=rng)
+                  rng=rng)

@@ -27,7 +27,6 @@ import pathlib
 import time
 from typing import Any, Mapping
 
-import flax.linen as nn
 import jax
 import ml_collections
 import numpy as np
@@ -137,8 +136,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
   # ------------------------------------------- model, optimizer, shardings, train step
   training = builder.build_training(config, shapes, mesh, rng=jax.random.PRNGKey(seed))
   num_steps = int(tcfg.num_steps)
-  params_abstract = nn.meta.unbox(training.boxed_params)
-  for name, size in optim.group_sizes(config.optim, params_abstract).items():
+  for name, size in optim.group_sizes(config.optim, training.abstract.params).items():
     _log.info("param group %-10s %10d values, lr(0)=%.3g", name, size,
               float(training.lr_fns[name](0)))
   for line in sharding_lib.describe_shardings(training.shardings.params):

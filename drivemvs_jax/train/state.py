@@ -98,9 +98,17 @@ def create_train_state(model_init_fn: Callable[[jax.Array], Mapping[str, PyTree]
   abstract, names = abstract_train_state(model_init_fn, tx, rng)
   shardings = sharding_lib.state_shardings(abstract, mesh, rules, param_names=names,
                                            fsdp_min_size=fsdp_min_size)
+  return init_into_shardings(model_init_fn, tx, rng, mesh, shardings), shardings
+
+
+def init_into_shardings(model_init_fn: Callable[[jax.Array], Mapping[str, PyTree]],
+                        tx: optax.GradientTransformation, rng: jax.Array, mesh,
+                        shardings: TrainState) -> TrainState:
+  """`init_state(model_init_fn(rng), tx, rng)` in one jit whose outputs land directly on
+  `shardings` (no replicated copy of the parameters is ever built)."""
   init = jax.jit(lambda r: init_state(model_init_fn(r), tx, r),
                  in_shardings=sharding_lib.replicated(mesh), out_shardings=shardings)
-  return init(rng), shardings
+  return init(rng)
 
 
 def abstract_with_shardings(abstract: TrainState, shardings: TrainState) -> TrainState:
