@@ -62,7 +62,7 @@ def launch(worker_args: list[str], *, num_processes: int = 2, devices_per_proces
     env = worker_env(devices=devices_per_process, process_id=pid, num_processes=num_processes,
                      port=port, extra_env=extra_env)
     procs.append(popen(worker_args, env))
-  logs, failed = [], []
+  logs, failed, timed_out = [], [], []
   for pid, p in enumerate(procs):
     try:
       out, _ = p.communicate(timeout=timeout)
@@ -70,13 +70,18 @@ def launch(worker_args: list[str], *, num_processes: int = 2, devices_per_proces
       for q in procs:
         q.kill()
       out, _ = p.communicate()
-      failed.append(pid)
+      timed_out.append(pid)
     logs.append(out)
     if p.returncode != 0:
       failed.append(pid)
-  if failed:
-    raise RuntimeError("multi-process run failed in processes "
-                       f"{sorted(set(failed))}:\n" + "\n----\n".join(l[-4000:] for l in logs))
+  if failed or timed_out:
+    # A timeout is named as such: on a loaded machine a healthy run can outlast it, and its log
+    # then ends mid-run without an error.
+    why = (f"killed after the {timeout:g} s timeout: processes {sorted(timed_out)}; "
+           if timed_out else "")
+    raise RuntimeError(f"multi-process run failed ({why}non-zero exit: processes "
+                       f"{sorted(set(failed) - set(timed_out))}):\n"
+                       + "\n----\n".join(l[-4000:] for l in logs))
   return logs
 
 
