@@ -62,7 +62,7 @@ def launch(worker_args: list[str], *, num_processes: int = 2, devices_per_proces
     env = worker_env(devices=devices_per_process, process_id=pid, num_processes=num_processes,
                      port=port, extra_env=extra_env)
     procs.append(popen(worker_args, env))
-  logs, failed, timed_out = [], [], []
+  logs, failed, timed_out = [], [], None
   for pid, p in enumerate(procs):
     try:
       out, _ = p.communicate(timeout=timeout)
@@ -70,17 +70,18 @@ def launch(worker_args: list[str], *, num_processes: int = 2, devices_per_proces
       for q in procs:
         q.kill()
       out, _ = p.communicate()
-      timed_out.append(pid)
+      timed_out = pid          # the others are dead now: their communicate() returns
     logs.append(out)
-    if p.returncode != 0:
+    # After a timeout every process is killed: their exit codes say nothing more.
+    if p.returncode != 0 and timed_out is None:
       failed.append(pid)
-  if failed or timed_out:
+  if failed or timed_out is not None:
     # A timeout is named as such: on a loaded machine a healthy run can outlast it, and its log
     # then ends mid-run without an error.
-    why = (f"killed after the {timeout:g} s timeout: processes {sorted(timed_out)}; "
-           if timed_out else "")
-    raise RuntimeError(f"multi-process run failed ({why}non-zero exit: processes "
-                       f"{sorted(set(failed) - set(timed_out))}):\n"
+    why = [f"non-zero exit in processes {failed}"] if failed else []
+    if timed_out is not None:
+      why.append(f"process {timed_out} outlasted the {timeout:g} s timeout, all were killed")
+    raise RuntimeError(f"multi-process run failed ({'; '.join(why)}):\n"
                        + "\n----\n".join(l[-4000:] for l in logs))
   return logs
 
