@@ -113,8 +113,31 @@ def default_data_config() -> ml_collections.ConfigDict:
   cfg.color_aug.saturation = 0.2
   cfg.color_aug.hue = 0.2        # fraction of a full turn (kornia ColorJiggle convention)
 
-  # Prompt availability per clip: all views / reference only / sources only (DESIGN §6).
-  cfg.prompt_availability = (0.5, 0.25, 0.25)
+  # One crop (reference frames), flip, colour jitter (per view index) and virtual LiDAR sensor
+  # per clip; False = every image drawn independently (the ablation; docs/DECISIONS.md).
+  cfg.clip_consistent = True
+
+  # Prompt mode per clip (`prompt_modes.PROMPT_MODES`, weights normalised); eval: always
+  # 'both' here (evaluation applies its own mode). The release trains 0.4/0.2/0.2/0.2.
+  cfg.prompt_modes = ml_collections.ConfigDict(dict(both=0.5, cur_only=0.25, src_only=0.25,
+                                                    none=0.0))
+  # Deprecated alias: (p_all, p_ref, p_src) -> both/cur_only/src_only with none=0, used only
+  # while `prompt_modes` keeps its default (`resolve_prompt_modes`).
+  cfg.prompt_availability = ml_collections.config_dict.placeholder(tuple)
+
+  # Stereo failures per clip, one u ~ U(0,1): u < static_prob: every source view becomes a
+  # copy of its frame's reference view; next pose_scale_prob: source-to-reference
+  # translations scaled by 1 + pose_scale_range * U(-1,1). Release: 0.15 / 0.25 / 0.3.
+  cfg.stereo_failure = ml_collections.ConfigDict()
+  cfg.stereo_failure.static_prob = 0.0
+  cfg.stereo_failure.pose_scale_prob = 0.0
+  cfg.stereo_failure.pose_scale_range = 0.3
+  # Far-range cut per clip: with `prob`, zero every prompt above the q ~ U(q_range) quantile
+  # of the clip's reference prompts (>= min_samples of them). Release: 0.5, (0.5, 1), 16.
+  cfg.prompt_range_cut = ml_collections.ConfigDict()
+  cfg.prompt_range_cut.prob = 0.0
+  cfg.prompt_range_cut.q_range = (0.5, 1.0)
+  cfg.prompt_range_cut.min_samples = 16
   # Knobs passed through to geometry.lidar.synthesize_lidar_from_depth (virtual LiDAR);
   # the defaults are LidarSynthesisConfig's, so the two never drift apart.
   cfg.prompt_synthesis = ml_collections.ConfigDict(
@@ -123,7 +146,36 @@ def default_data_config() -> ml_collections.ConfigDict:
   # Depth range (DESIGN §6).
   cfg.depth_range = ml_collections.ConfigDict()
   cfg.depth_range.train = "gt"          # 'gt': min*U[0.5,1), max*U[1,2) of the clip's GT
+  # 'mixed' (train): per clip 'gt' with train_gt_prob, else 'prompt' (release: 0.5).
+  cfg.depth_range.train_gt_prob = 0.5
   cfg.depth_range.eval = "prompt"       # 'prompt': (0.5 q02, 2 q98) of the prompts, clamped
   cfg.depth_range.clamp = (0.5, 250.0)
   cfg.depth_range.fixed = (0.5, 100.0)  # fallback when no GT / no prompt exists
   return cfg
+
+
+def resolve_prompt_modes(data_cfg) -> dict[str, float]:
+  """The training prompt-mode weights {mode: weight} of a data config.
+
+  `data.prompt_modes`, unless an old config sets `data.prompt_availability` (p_all, p_ref,
+  p_src) and leaves `prompt_modes` at its default: then both=p_all, cur_only=p_ref,
+  src_only=p_src, none=0. Setting both to non-defaults is an error.
+  """
+  modes = data_cfg.get("prompt_modes")
+  modes = dict(modes.items()) if modes is not None else None
+  availability = data_cfg.get("prompt_availability")
+  if availability is None:
+    if modes is None:
+      raise ValueError("data.prompt_modes is not set: expected weights for both, cur_only, "
+                       "src_only, none")
+    return modes
+  default = dict(default_data_config().prompt_modes.items())
+  if modes is not None and modes != default:
+    raise ValueError(f"data.prompt_availability={tuple(availability)} and data.prompt_modes="
+                     f"{modes} are both set: set only data.prompt_modes (availability "
+                     "(p_all, p_ref, p_src) = both/cur_only/src_only, none=0)")
+  if len(availability) != 3:
+    raise ValueError(f"data.prompt_availability={tuple(availability)}: expected (p_all, p_ref, "
+                     "p_src)")
+  p_all, p_ref, p_src = (float(p) for p in availability)
+  return {"both": p_all, "cur_only": p_ref, "src_only": p_src, "none": 0.0}

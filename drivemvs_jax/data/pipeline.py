@@ -102,6 +102,10 @@ class ClipLoader:
         "frame_ids": ids.astype(np.int32), "condition": np.array(condition),
         "clip": np.int64(c), "flip": sample.pop("meta_flip"),
         "prompt_views": sample.pop("meta_avail"),
+        # Indices into prompt_modes.PROMPT_MODES, transforms.STEREO_FAILURES / RANGE_RULES.
+        "prompt_mode": sample.pop("meta_prompt_mode"),
+        "stereo_failure": sample.pop("meta_stereo_failure"),
+        "range_rule": sample.pop("meta_range_rule"),
     }
     return sample
 

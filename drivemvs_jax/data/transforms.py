@@ -22,9 +22,10 @@ from typing import Any, Sequence
 import cv2
 import numpy as np
 
+from drivemvs_jax.data import config as config_lib
+from drivemvs_jax.data import prompt_modes
 from drivemvs_jax.data.sources import base
 from drivemvs_jax.geometry import cameras
-
 from drivemvs_jax.geometry import lidar as lidar_lib
 
 Frame = base.Frame
@@ -108,12 +109,16 @@ def synthesis_config(cfg: Any) -> lidar_lib.LidarSynthesisConfig:
   return lidar_lib.LidarSynthesisConfig.from_mapping(cfg)
 
 
-def synthesize_prompt(depth: np.ndarray, K: np.ndarray, rng: np.random.Generator, cfg: Any
-                      ) -> np.ndarray:
-  """Sparse virtual-LiDAR prompt `[H,W]` from dense depth (`lidar.synthesize_lidar_from_depth`)."""
+def synthesize_prompt(depth: np.ndarray, K: np.ndarray, rng: np.random.Generator, cfg: Any,
+                      sensor: lidar_lib.VirtualSensor | None = None) -> np.ndarray:
+  """Sparse virtual-LiDAR prompt `[H,W]` from dense depth (`lidar.synthesize_lidar_from_depth`).
+
+  `sensor`: the clip's virtual sensor; None draws a new one from `rng` (per image).
+  """
   if not np.any(depth > 0):
     return np.zeros(depth.shape, np.float32)
-  return np.asarray(lidar_lib.synthesize_lidar_from_depth(depth, K, rng, cfg), np.float32)
+  return np.asarray(lidar_lib.synthesize_lidar_from_depth(depth, K, rng, cfg, sensor=sensor),
+                    np.float32)
 
 
 def prompt_availability(rng: np.random.Generator, probs: Sequence[float], num_views: int
@@ -128,6 +133,77 @@ def prompt_availability(rng: np.random.Generator, probs: Sequence[float], num_vi
   elif r >= p_all:
     avail[1:] = False
   return avail
+
+
+STEREO_FAILURES = ("none", "static", "pose_scale")
+
+
+def draw_stereo_failure(rng: np.random.Generator, cfg: Any) -> tuple[str, float]:
+  """(failure, translation scale) of one clip from `data.stereo_failure`.
+
+  Draws nothing when both probabilities are 0; else one u ~ U(0,1) and one r ~ U(-1,1), always
+  both: u < static_prob -> 'static'; u < static_prob + pose_scale_prob -> 'pose_scale' with
+  scale 1 + pose_scale_range * r; else 'none' (scale 1).
+  """
+  p_static, p_scale = float(cfg.static_prob), float(cfg.pose_scale_prob)
+  if not (0.0 <= p_static and 0.0 <= p_scale and p_static + p_scale <= 1.0):
+    raise ValueError(f"data.stereo_failure static_prob={p_static}, pose_scale_prob={p_scale}: "
+                     "expected probabilities with a sum <= 1")
+  if p_static + p_scale <= 0.0:
+    return "none", 1.0
+  u, r = rng.random(), rng.uniform(-1.0, 1.0)
+  if u < p_static:
+    return "static", 1.0
+  if u < p_static + p_scale:
+    return "pose_scale", 1.0 + float(cfg.pose_scale_range) * r
+  return "none", 1.0
+
+
+def scale_source_translations(cam_T_world: np.ndarray, scale: float) -> np.ndarray:
+  """`[T,V,4,4]` poses whose reference-from-source translations are multiplied by `scale`.
+
+  Per frame t and source v: ref_T_src = ref_T_world src_T_world^-1, its translation times
+  `scale`, and the source pose recomputed as ref_T_src'^-1 ref_T_world (reference poses and
+  relative rotations unchanged).
+  """
+  poses = np.array(cam_T_world, np.float64, copy=True)
+  ref_T_world = poses[:, :1]
+  ref_T_src = ref_T_world @ cameras.invert_pose(poses[:, 1:])
+  ref_T_src[..., :3, 3] *= scale
+  poses[:, 1:] = cameras.invert_pose(ref_T_src) @ ref_T_world
+  return poses
+
+
+def draw_range_cut(rng: np.random.Generator, cfg: Any) -> float | None:
+  """The quantile q of a far-range prompt cut, or None (no cut), from `data.prompt_range_cut`.
+
+  Draws nothing when `prob` is 0; else one u ~ U(0,1) and q ~ U(q_range), always both.
+  """
+  prob = float(cfg.prob)
+  if not 0.0 <= prob <= 1.0:
+    raise ValueError(f"data.prompt_range_cut.prob={prob}: expected a probability in [0, 1]")
+  if prob <= 0.0:
+    return None
+  lo, hi = (float(q) for q in cfg.q_range)
+  if not 0.0 <= lo <= hi <= 1.0:
+    raise ValueError(f"data.prompt_range_cut.q_range={tuple(cfg.q_range)}: expected "
+                     "0 <= lo <= hi <= 1")
+  u, q = rng.random(), rng.uniform(lo, hi)
+  return q if u < prob else None
+
+
+def cut_prompt_range(prompt: np.ndarray, pool: np.ndarray, q: float, min_samples: int
+                     ) -> tuple[np.ndarray, float | None]:
+  """(prompt with every value above the q-quantile of `pool`'s valid values zeroed, limit).
+
+  No cut (limit None) when `pool` holds fewer than `min_samples` valid values. The quantile is
+  exact (linear interpolation) where the release estimates it from 4096 draws.
+  """
+  valid = pool[pool > 0]
+  if valid.size < max(int(min_samples), 1):
+    return prompt, None
+  limit = float(np.quantile(valid.astype(np.float64), q))
+  return np.where(prompt > limit, np.float32(0), prompt).astype(prompt.dtype), limit
 
 
 # ------------------------------------------------------------------------------------------
@@ -185,10 +261,23 @@ def color_jiggle(image: np.ndarray, rng: np.random.Generator, brightness: float,
   order: brightness adds (b-1), contrast multiplies by c, saturation scales HSV S, hue rotates
   HSV H; each result is clipped to [0,1].
   """
-  factors = [rng.uniform(1 - brightness, 1 + brightness), rng.uniform(1 - contrast, 1 + contrast),
-             rng.uniform(1 - saturation, 1 + saturation), rng.uniform(-hue, hue)]
+  return apply_color_jiggle(image, draw_color_jiggle(rng, brightness, contrast, saturation, hue))
+
+
+def draw_color_jiggle(rng: np.random.Generator, brightness: float, contrast: float,
+                      saturation: float, hue: float) -> tuple[tuple[float, ...], np.ndarray]:
+  """The parameters of one `color_jiggle`: (b, c, s, hue shift) then the order of the 4 ops."""
+  factors = (rng.uniform(1 - brightness, 1 + brightness), rng.uniform(1 - contrast, 1 + contrast),
+             rng.uniform(1 - saturation, 1 + saturation), rng.uniform(-hue, hue))
+  return factors, rng.permutation(4)
+
+
+def apply_color_jiggle(image: np.ndarray, params: tuple[tuple[float, ...], np.ndarray]
+                       ) -> np.ndarray:
+  """`color_jiggle` of a float32 RGB `[H,W,3]` image with drawn parameters (draw_color_jiggle)."""
+  factors, order = params
   img = image.astype(np.float32)
-  for op in rng.permutation(4):
+  for op in order:
     if op == 0:
       img = np.clip(img + (factors[0] - 1.0), 0.0, 1.0)
     elif op == 1:
@@ -210,7 +299,7 @@ def color_jiggle(image: np.ndarray, rng: np.random.Generator, brightness: float,
 
 def _prompt_for(frame: Frame, K: np.ndarray, depth: np.ndarray | None, hw, source_cfg,
                 synth_cfg, lidar_beams: int | None, rng: np.random.Generator,
-                where: str) -> np.ndarray:
+                where: str, sensor: lidar_lib.VirtualSensor | None = None) -> np.ndarray:
   mode = source_cfg.prompt
   points = frame.get("lidar_points")
   if mode == "lidar" or (mode == "auto" and points is not None):
@@ -223,8 +312,19 @@ def _prompt_for(frame: Frame, K: np.ndarray, depth: np.ndarray | None, hw, sourc
   if mode in ("synthesize", "auto"):
     if depth is None:
       raise base.DataError(f"{where}: prompt synthesis needs dense depth; the frame has none")
-    return synthesize_prompt(depth, K, rng, synth_cfg)
+    return synthesize_prompt(depth, K, rng, synth_cfg, sensor)
   raise ValueError(f"source prompt={mode!r}: expected 'lidar', 'synthesize' or 'auto'")
+
+
+def _may_synthesize(frames: Sequence[Sequence[Frame]], source_cfg) -> bool:
+  """Whether some view of the clip gets a virtual-LiDAR prompt (then a sensor is drawn)."""
+  mode = source_cfg.prompt
+  return mode == "synthesize" or (mode == "auto" and any(
+      f.get("lidar_points") is None for row in frames for f in row))
+
+
+# Depth-range rule a sample used (`meta_range_rule`).
+RANGE_RULES = ("gt", "prompt", "fixed")
 
 
 def build_sample(frames: Sequence[Sequence[Frame]], view_valid: np.ndarray, data_cfg: Any,
@@ -233,13 +333,29 @@ def build_sample(frames: Sequence[Sequence[Frame]], view_valid: np.ndarray, data
                  synth_cfg: Any = None) -> dict[str, Any]:
   """Turns decoded frames `[T][V]` of one clip into one batch element (module docstring).
 
+  Random draws, in this order (a step whose feature is off, or the eval split, draws nothing):
+    1. flip (1 uniform);  2. prompt mode (1 uniform, `prompt_modes.sample_prompt_mode`);
+    3. stereo failure (u, r: `draw_stereo_failure`);
+    4. clip_consistent: the virtual sensor (`lidar.sample_virtual_sensor`, when a view may be
+       synthesised), then one reference crop per input image size in order of first
+       appearance over t;
+    5. per frame t, view v (row-major): the source's crop (every crop when not
+       clip_consistent), then the prompt synthesis (its own sensor when not clip_consistent);
+    6. prompt range cut (u, q: `draw_range_cut`);
+    7. depth-range rule ('mixed': 1 uniform), then the GT rule's 2 uniforms;
+    8. colour jitter: clip_consistent: one parameter set per view index v (shared over t);
+       otherwise one per (t, v).
+  With clip_consistent False and the default data config this is the per-image stream of the
+  earlier code, so its samples are reproduced bit for bit.
+
   Args:
     frames: frames[t][v], v = 0 the reference; padded views may repeat any frame.
     view_valid: `[T,V]` bool.
     data_cfg: `default_data_config()`-shaped config.
     source_cfg: the source's config (prompt, beams, gt, ...).
     rng: the record's generator (all randomness comes from it, in a fixed order).
-    train: augment (random crop, flip, colour) and the training depth-range rule.
+    train: augment (crop, flip, colour, prompt modes, stereo failures, range cut) and the
+      training depth-range rule.
     lidar_beams: beams of the source's LiDAR (for beam downsampling).
     names: frames' names `[T][V]` for error messages.
     synth_cfg: `synthesis_config(data_cfg.prompt_synthesis)`, built once by the caller.
@@ -248,9 +364,35 @@ def build_sample(frames: Sequence[Sequence[Frame]], view_valid: np.ndarray, data
     synth_cfg = synthesis_config(data_cfg.prompt_synthesis)
   out_hw = tuple(int(v) for v in data_cfg.image_hw)
   T, V = len(frames), len(frames[0])
+  consistent = bool(data_cfg.get("clip_consistent", True))
+  crop_scale = tuple(data_cfg.crop_scale)
+  view_valid = np.asarray(view_valid, bool)
+
+  # 1-3: per-clip draws.
   do_flip = train and rng.random() < data_cfg.flip_prob
-  avail = (prompt_availability(rng, data_cfg.prompt_availability, V) if train
-           else np.ones(V, bool))
+  mode = (prompt_modes.sample_prompt_mode(rng, config_lib.resolve_prompt_modes(data_cfg))
+          if train else "both")
+  keep = prompt_modes.view_keep_mask(mode, V)
+  failure, pose_scale = (draw_stereo_failure(rng, data_cfg.stereo_failure) if train
+                         else ("none", 1.0))
+  static = failure == "static"
+  # Views whose prompt is computed: the kept ones, and the reference when static sources copy it.
+  computed = keep.copy()
+  if static and keep[1:].any():
+    computed[0] = True
+
+  # 4: the clip's sensor and reference crops.
+  sensor = None
+  ref_boxes: dict[tuple[int, int], tuple[int, int, int, int]] = {}
+  if consistent:
+    if _may_synthesize(frames, source_cfg):
+      sensor = lidar_lib.sample_virtual_sensor(rng, synth_cfg)
+    for t in range(T):
+      in_hw = tuple(np.shape(frames[t][0]["image"])[:2])
+      if in_hw not in ref_boxes:
+        ref_boxes[in_hw] = crop_box(in_hw, out_hw, rng if train else None, crop_scale)
+
+  # 5: per view. Static clips load only the reference views (the sources become copies).
   images = np.zeros((T, V) + out_hw + (3,), np.float32)
   Ks = np.zeros((T, V, 3, 3), np.float64)
   poses = np.zeros((T, V, 4, 4), np.float64)
@@ -258,7 +400,7 @@ def build_sample(frames: Sequence[Sequence[Frame]], view_valid: np.ndarray, data
   depth = np.zeros((T,) + out_hw, np.float32)
   sky = np.zeros((T,) + out_hw, bool)
   for t in range(T):
-    for v in range(V):
+    for v in range(1 if static else V):
       frame = frames[t][v]
       where = names[t][v] if names is not None else f"frame t={t} v={v}"
       image = frame["image"]
@@ -266,7 +408,10 @@ def build_sample(frames: Sequence[Sequence[Frame]], view_valid: np.ndarray, data
         raise base.DataError(f"{where}: expected uint8 [H,W,3] image, found {image.dtype} "
                              f"{image.shape}")
       in_hw = image.shape[:2]
-      box = crop_box(in_hw, out_hw, rng if train else None, tuple(data_cfg.crop_scale))
+      if consistent and v == 0:
+        box = ref_boxes[tuple(in_hw)]
+      else:
+        box = crop_box(in_hw, out_hw, rng if train else None, crop_scale)
       K = crop_resize_K(base.check_intrinsics(frame["K"], where), box, out_hw)
       Ks[t, v] = K
       poses[t, v] = base.check_pose(frame["cam_T_world"], where)
@@ -291,41 +436,86 @@ def build_sample(frames: Sequence[Sequence[Frame]], view_valid: np.ndarray, data
           raise base.DataError(f"{where}: training needs ground-truth depth; the frame has none")
         if frame.get("sky") is not None:
           sky[t] = crop_resize(np.asarray(frame["sky"], bool), box, out_hw, nearest=True)
-      if avail[v] and view_valid[t, v]:
+      if computed[v] and view_valid[t, v]:
         prompt[t, v] = _prompt_for(frame, K, dense, out_hw, source_cfg, synth_cfg,
-                                   lidar_beams, rng, where)
+                                   lidar_beams, rng, where, sensor)
+  if static:
+    # Zero baseline: every source view is its frame's reference view (image after colour).
+    Ks[:, 1:], poses[:, 1:] = Ks[:, :1], poses[:, :1]
+    prompt[:, 1:] = np.where(view_valid[:, 1:, None, None], prompt[:, :1], 0.0)
+  elif failure == "pose_scale":
+    poses = scale_source_translations(poses, pose_scale)
   # Re-centre the world on the reference camera of frame 0.
   poses = poses @ cameras.invert_pose(poses[0, 0])[None, None]
+
+  # 6: far-range cut (limit from the reference prompts, or the sources' when the mode drops
+  # the reference), then the prompt mode.
+  if train:
+    cut_q = draw_range_cut(rng, data_cfg.prompt_range_cut)
+    if cut_q is not None:
+      pool = prompt[:, 0][view_valid[:, 0]] if computed[0] else prompt[:, 1:][view_valid[:, 1:]]
+      prompt, _ = cut_prompt_range(prompt, pool, cut_q,
+                                   int(data_cfg.prompt_range_cut.min_samples))
+  prompt = prompt_modes.apply_prompt_mode(prompt, mode, view_axis=1).astype(np.float32)
+
+  # 7: depth range.
   rule = data_cfg.depth_range.train if train else data_cfg.depth_range.eval
   fixed = tuple(data_cfg.depth_range.fixed)
+  mixed = rule == "mixed"
+  if mixed:
+    if not train:
+      raise ValueError("data.depth_range.eval='mixed': 'mixed' is a training rule; expected "
+                       "'gt', 'prompt' or 'fixed'")
+    rule = "gt" if rng.random() < float(data_cfg.depth_range.train_gt_prob) else "prompt"
+  prompt_values = prompt[view_valid]
+  if mixed and rule == "prompt" and not np.any(prompt_values > 0):
+    rule = "gt"  # no prompt survived the mode / cut: the GT range, not the fixed one
   if rule == "gt":
     depth_range = train_depth_range(depth, rng, fixed)
+    used = "gt" if np.any(depth > 0) else "fixed"
   elif rule == "prompt":
-    depth_range = prompt_depth_range(prompt[view_valid], tuple(data_cfg.depth_range.clamp),
-                                     fixed)
+    depth_range = prompt_depth_range(prompt_values, tuple(data_cfg.depth_range.clamp), fixed)
+    used = "prompt" if np.any(prompt_values > 0) else "fixed"
   elif rule == "fixed":
     depth_range = np.asarray(fixed, np.float32)
+    used = "fixed"
   else:
-    raise ValueError(f"depth_range rule {rule!r}: expected 'gt', 'prompt' or 'fixed'")
+    raise ValueError(f"depth_range rule {rule!r}: expected 'gt', 'prompt', 'fixed' or "
+                     "(train) 'mixed'")
   sample = {"images": images, "K": Ks.astype(np.float32),
             "cam_T_world": poses.astype(np.float32), "view_valid": view_valid.astype(bool),
             "prompt": prompt, "depth_range": depth_range.astype(np.float32), "depth": depth,
             "sky": sky}
   if do_flip:
     sample = flip_sample(sample)
+
+  # 8: colour.
   if train and data_cfg.color_aug.enabled:
     ca = data_cfg.color_aug
-    for t in range(T):
-      for v in range(V):
-        sample["images"][t, v] = color_jiggle(sample["images"][t, v], rng, ca.brightness,
-                                              ca.contrast, ca.saturation, ca.hue)
+    jitter_args = (ca.brightness, ca.contrast, ca.saturation, ca.hue)
+    for v in range(1 if static else V):
+      if consistent:
+        params = draw_color_jiggle(rng, *jitter_args)
+        for t in range(T):
+          sample["images"][t, v] = apply_color_jiggle(sample["images"][t, v], params)
+    if not consistent:
+      for t in range(T):
+        for v in range(1 if static else V):
+          sample["images"][t, v] = color_jiggle(sample["images"][t, v], rng, *jitter_args)
+  if static:
+    sample["images"][:, 1:] = sample["images"][:, :1]
   sample["meta_flip"] = np.bool_(do_flip)
-  sample["meta_avail"] = avail
+  sample["meta_avail"] = keep
+  sample["meta_prompt_mode"] = np.int32(prompt_modes.PROMPT_MODES.index(mode))
+  sample["meta_stereo_failure"] = np.int32(STEREO_FAILURES.index(failure))
+  sample["meta_range_rule"] = np.int32(RANGE_RULES.index(used))
   return sample
 
 
 __all__ = [
-    "build_sample", "color_jiggle", "crop_box", "crop_resize", "crop_resize_K",
-    "downsample_beams", "flip_sample", "project_points", "prompt_availability",
-    "prompt_depth_range", "synthesis_config", "synthesize_prompt", "train_depth_range",
+    "RANGE_RULES", "STEREO_FAILURES", "apply_color_jiggle", "build_sample", "color_jiggle",
+    "crop_box", "crop_resize", "crop_resize_K", "cut_prompt_range", "downsample_beams",
+    "draw_color_jiggle", "draw_range_cut", "draw_stereo_failure", "flip_sample",
+    "project_points", "prompt_availability", "prompt_depth_range", "scale_source_translations",
+    "synthesis_config", "synthesize_prompt", "train_depth_range",
 ]

@@ -10,7 +10,9 @@ Frames: the LiDAR frame is x forward, y left, z up (Velodyne/KITTI); cameras are
   sweeps without a ring index (KITTI velodyne files), by elevation angle. Beam 0 is the lowest.
 * `blind_views`: drop the prompts of chosen views (the blind-view protocol).
 * `synthesize_lidar_from_depth`: a virtual spinning LiDAR sampled from dense depth (training
-  sets without LiDAR), every knob in `LidarSynthesisConfig`, deterministic given the rng.
+  sets without LiDAR), every knob in `LidarSynthesisConfig`, deterministic given the rng. It is
+  `sample_virtual_sensor` (the sensor: beams, fan, mount; one per clip in training) followed by
+  `simulate_lidar` (one frame's scan: per-return noise, dropouts, outliers).
 """
 from __future__ import annotations
 
@@ -289,7 +291,7 @@ class LidarSynthesisConfig:
   """Every knob of `synthesize_lidar_from_depth` (field names match data config `prompt_synthesis`).
 
   Attributes:
-    beams_range: (lo, hi) number of beams, drawn uniformly per call (inclusive).
+    beams_range: (lo, hi) number of beams, drawn uniformly per sensor (inclusive).
     elevation_range_deg: elevations of the lowest and highest beam in the sensor frame.
     shift_jitter_deg: the whole fan is shifted by U(-j, j) (sensor pitch / mounting error).
     angle_jitter_deg: per-beam Gaussian std of the elevation (irregular laser spacing).
@@ -381,9 +383,77 @@ def _depth_edges(depth: np.ndarray, threshold_rel: float) -> tuple[np.ndarray, n
   return edge, near, far
 
 
+@dataclasses.dataclass(frozen=True)
+class VirtualSensor:
+  """One virtual LiDAR: everything about the sensor that stays fixed while it scans a clip.
+
+  Drawn by `sample_virtual_sensor`; `simulate_lidar` scans one depth map with it (the per-return
+  noise, dropouts and outliers are drawn there, per frame). The same sensor sits at the same
+  pose relative to every camera it is used with (a rig), so one sensor per clip gives a scan
+  pattern that is stable in time (RELEASE §8.3).
+
+  Attributes:
+    beam_elevations_deg: ascending elevation of each beam in the sensor frame (L beams).
+    azimuth_phase_deg: phase of the azimuth grid, in [0, azimuth_step_deg).
+    mount_shift_m: (x, y, z) offset added to the nominal mount, camera frame.
+    mount_rot_rad: (yaw, pitch, roll) of the sensor relative to the aligned mount.
+  """
+  beam_elevations_deg: tuple[float, ...]
+  azimuth_phase_deg: float
+  mount_shift_m: tuple[float, float, float]
+  mount_rot_rad: tuple[float, float, float]
+
+  @property
+  def num_beams(self) -> int:
+    return len(self.beam_elevations_deg)
+
+  def cam_T_lidar(self, cfg: LidarSynthesisConfig | Mapping[str, Any] | None = None
+                  ) -> np.ndarray:
+    """[4,4] float64 sensor pose in the camera frame (nominal mount `cfg.mount_offset_m`)."""
+    cfg = LidarSynthesisConfig.from_mapping(cfg)
+    cam_T_lidar = np.eye(4)
+    cam_T_lidar[:3, :3] = CAM_R_LIDAR_ALIGNED @ _rotation_zyx(*self.mount_rot_rad)
+    cam_T_lidar[:3, 3] = np.asarray(cfg.mount_offset_m, np.float64) + np.asarray(
+        self.mount_shift_m, np.float64)
+    return cam_T_lidar
+
+
+def sample_virtual_sensor(rng: np.random.Generator | int | None = None,
+                          cfg: LidarSynthesisConfig | Mapping[str, Any] | None = None
+                          ) -> VirtualSensor:
+  """Draws one virtual sensor (beam count, fan, jitter, azimuth phase, mount shift/rotation).
+
+  Draw order (fixed): beams (1 integer), fan shift (1 uniform), per-beam jitter (L normals),
+  azimuth phase (1 uniform), mount shift (3 uniforms), mount rotation (3 uniforms).
+  """
+  cfg = LidarSynthesisConfig.from_mapping(cfg)
+  rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+  num_beams = int(rng.integers(cfg.beams_range[0], cfg.beams_range[1] + 1))
+  lo, hi = cfg.elevation_range_deg
+  fan = np.linspace(lo, hi, num_beams) if num_beams > 1 else np.array([0.5 * (lo + hi)])
+  fan = fan + rng.uniform(-cfg.shift_jitter_deg, cfg.shift_jitter_deg)
+  fan = np.sort(fan + rng.normal(0.0, cfg.angle_jitter_deg, num_beams))
+  az_phase = rng.uniform(0.0, cfg.azimuth_step_deg)
+  shift = rng.uniform(-cfg.mount_shift_m, cfg.mount_shift_m, 3)
+  rot = np.radians(rng.uniform(-cfg.mount_rot_deg, cfg.mount_rot_deg, 3))
+  return VirtualSensor(tuple(float(e) for e in fan), float(az_phase),
+                       tuple(float(x) for x in shift), tuple(float(x) for x in rot))
+
+
+def _check_depth_and_K(depth, K):
+  depth = np.asarray(depth)
+  if depth.ndim != 2:
+    raise ValueError(f"depth: expected [H,W], found shape {depth.shape}.")
+  K = np.asarray(K, np.float64)
+  if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
+    raise ValueError(f"K: expected finite [3,3] intrinsics with positive focals, found {K}.")
+  return np.where(np.isfinite(depth), depth, 0.0).astype(np.float32), K
+
+
 def synthesize_lidar_from_depth(depth: np.ndarray, K: np.ndarray,
                                 rng: np.random.Generator | int | None = None,
                                 cfg: LidarSynthesisConfig | Mapping[str, Any] | None = None, *,
+                                sensor: VirtualSensor | None = None,
                                 return_info: bool = False):
   """Samples a virtual spinning LiDAR from a dense depth map and returns its sparse prompt.
 
@@ -398,6 +468,8 @@ def synthesize_lidar_from_depth(depth: np.ndarray, K: np.ndarray,
     K: [3,3] intrinsics of the depth map.
     rng: numpy Generator or seed (the output is a deterministic function of it).
     cfg: LidarSynthesisConfig or a mapping of its fields.
+    sensor: the virtual sensor to scan with (one per clip); None draws one from `rng` first
+      (`sample_virtual_sensor`), then the per-return effects.
     return_info: also return a dict (num_beams, beam_elevations_deg, cam_T_lidar [4,4],
       points_lidar [Q,3]).
 
@@ -406,28 +478,30 @@ def synthesize_lidar_from_depth(depth: np.ndarray, K: np.ndarray,
   """
   cfg = LidarSynthesisConfig.from_mapping(cfg)
   rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
-  depth = np.asarray(depth)
-  if depth.ndim != 2:
-    raise ValueError(f"depth: expected [H,W], found shape {depth.shape}.")
-  K = np.asarray(K, np.float64)
-  if K.shape != (3, 3) or not np.all(np.isfinite(K)) or K[0, 0] <= 0 or K[1, 1] <= 0:
-    raise ValueError(f"K: expected finite [3,3] intrinsics with positive focals, found {K}.")
+  depth, K = _check_depth_and_K(depth, K)
+  if sensor is None:
+    # Sensor draws first, in a fixed order, so the stream does not depend on the image content.
+    sensor = sample_virtual_sensor(rng, cfg)
+  return simulate_lidar(depth, K, sensor, rng, cfg, return_info=return_info)
+
+
+def simulate_lidar(depth: np.ndarray, K: np.ndarray, sensor: VirtualSensor,
+                   rng: np.random.Generator | int | None = None,
+                   cfg: LidarSynthesisConfig | Mapping[str, Any] | None = None, *,
+                   return_info: bool = False):
+  """Scans one dense depth map [H,W] with `sensor` (see `synthesize_lidar_from_depth`).
+
+  Per-return effects draw from `rng` in a fixed order: noise, dropout, outlier, outlier scale,
+  edge, mix (Q values each, Q the returns the fan selects).
+  """
+  cfg = LidarSynthesisConfig.from_mapping(cfg)
+  rng = rng if isinstance(rng, np.random.Generator) else np.random.default_rng(rng)
+  depth, K = _check_depth_and_K(depth, K)
   height, width = depth.shape
-  depth = np.where(np.isfinite(depth), depth, 0.0).astype(np.float32)
-
-  # Random draws first, in a fixed order, so the stream does not depend on the image content.
-  num_beams = int(rng.integers(cfg.beams_range[0], cfg.beams_range[1] + 1))
-  lo, hi = cfg.elevation_range_deg
-  fan = np.linspace(lo, hi, num_beams) if num_beams > 1 else np.array([0.5 * (lo + hi)])
-  fan = fan + rng.uniform(-cfg.shift_jitter_deg, cfg.shift_jitter_deg)
-  fan = np.sort(fan + rng.normal(0.0, cfg.angle_jitter_deg, num_beams))
-  az_phase = rng.uniform(0.0, cfg.azimuth_step_deg)
-  shift = rng.uniform(-cfg.mount_shift_m, cfg.mount_shift_m, 3)
-  yaw, pitch, roll = np.radians(rng.uniform(-cfg.mount_rot_deg, cfg.mount_rot_deg, 3))
-
-  cam_T_lidar = np.eye(4)
-  cam_T_lidar[:3, :3] = CAM_R_LIDAR_ALIGNED @ _rotation_zyx(yaw, pitch, roll)
-  cam_T_lidar[:3, 3] = np.asarray(cfg.mount_offset_m, np.float64) + shift
+  fan = np.asarray(sensor.beam_elevations_deg, np.float64)
+  num_beams = fan.size
+  az_phase = sensor.azimuth_phase_deg
+  cam_T_lidar = sensor.cam_T_lidar(cfg)
   lidar_T_cam = np.eye(4)
   lidar_T_cam[:3, :3] = cam_T_lidar[:3, :3].T
   lidar_T_cam[:3, 3] = -cam_T_lidar[:3, :3].T @ cam_T_lidar[:3, 3]
@@ -483,6 +557,6 @@ def synthesize_lidar_from_depth(depth: np.ndarray, K: np.ndarray,
                                    min_depth=1e-3)
   if return_info:
     info = {"num_beams": num_beams, "beam_elevations_deg": fan, "cam_T_lidar": cam_T_lidar,
-            "points_lidar": pts_sel.astype(np.float32)}
+            "sensor": sensor, "points_lidar": pts_sel.astype(np.float32)}
     return prompt, info
   return prompt

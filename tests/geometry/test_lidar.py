@@ -188,3 +188,49 @@ def test_synthesis_config_errors_name_the_key():
     lidar.synthesize_lidar_from_depth(depth, k, 0, {"beams_rang": (8, 8)})
   with pytest.raises(ValueError, match="dropout"):
     lidar.LidarSynthesisConfig(dropout=2.0)
+
+
+def test_sensor_draw_then_simulation_is_the_one_call_stream():
+  depth, k = _dense_scene_depth()
+  for seed in (0, 3):
+    whole, info = lidar.synthesize_lidar_from_depth(depth, k, seed, return_info=True)
+    rng = np.random.default_rng(seed)
+    sensor = lidar.sample_virtual_sensor(rng)
+    split = lidar.simulate_lidar(depth, k, sensor, rng)
+    np.testing.assert_array_equal(whole, split)
+    assert info["sensor"] == sensor and info["num_beams"] == sensor.num_beams
+
+
+def test_a_given_sensor_fixes_the_scan_pattern_and_noise_stays_per_frame():
+  depth, k = _dense_scene_depth()
+  sensor = lidar.sample_virtual_sensor(7)
+  lo, hi = lidar.LidarSynthesisConfig().beams_range
+  assert lo <= sensor.num_beams <= hi
+  np.testing.assert_array_equal(np.sort(sensor.beam_elevations_deg), sensor.beam_elevations_deg)
+  infos = [lidar.synthesize_lidar_from_depth(depth, k, s, sensor=sensor, return_info=True)
+           for s in (1, 2)]
+  for _, info in infos:
+    np.testing.assert_array_equal(info["beam_elevations_deg"], sensor.beam_elevations_deg)
+    np.testing.assert_array_equal(info["cam_T_lidar"], sensor.cam_T_lidar())
+  # Same sensor, other frame rng: the same lines, other per-return noise and dropouts.
+  (a, _), (b, _) = infos
+  assert not np.array_equal(a, b)
+  # Without per-return effects the sensor alone decides the prompt: any frame rng gives it.
+  quiet = dict(noise_std_m=0.0, noise_std_rel=0.0, dropout=0.0, outlier_frac=0.0,
+               edge_perturb=0.0)
+  c, d = (lidar.synthesize_lidar_from_depth(depth, k, s, quiet, sensor=sensor) for s in (1, 2))
+  np.testing.assert_array_equal(c, d)
+  assert np.count_nonzero(c) > 100
+  # Without a sensor each call draws its own: the fans differ.
+  fans = [lidar.synthesize_lidar_from_depth(depth, k, s, return_info=True)[1][
+      "beam_elevations_deg"] for s in (1, 2)]
+  assert fans[0].shape != fans[1].shape or not np.array_equal(fans[0], fans[1])
+
+
+def test_sensor_mount_is_a_rigid_pose_near_the_nominal_offset():
+  cfg = lidar.LidarSynthesisConfig()
+  for seed in range(5):
+    pose = lidar.sample_virtual_sensor(seed, cfg).cam_T_lidar(cfg)
+    np.testing.assert_allclose(pose[:3, :3] @ pose[:3, :3].T, np.eye(3), atol=1e-12)
+    assert np.linalg.det(pose[:3, :3]) > 0
+    assert np.all(np.abs(pose[:3, 3] - cfg.mount_offset_m) <= cfg.mount_shift_m + 1e-12)
