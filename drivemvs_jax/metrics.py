@@ -20,8 +20,17 @@ The spec (DESIGN §9, REFERENCE §10, paper Tab. "depth metric definitions"):
 * Images are averaged with equal weight ("frame average", as the paper: first over the valid
   pixels of each image, then over images). Images without valid pixels are skipped and counted.
 
-TAE follows Video-Depth-Anything's `eval_tae.py` (REFERENCE §15.4); the choices are in
-`temporal_alignment_error`.
+Near-prompt-free metrics (RELEASE §10): `depth_metrics_np` evaluates the same spec on GT pixels
+farther than `radius` px (Chebyshev; the release's 5x5 max-pool = radius 2) from every valid
+prompt pixel of the reference view (`near_prompt_mask`). Its keys carry an `_np` suffix
+(`mae_np`, `abs_rel_np`, `tau_np`, ..., `valid_px_np`).
+
+Two TAEs, reported side by side under different keys:
+* `tae`: Video-Depth-Anything's `eval_tae.py` (REFERENCE §15.4), forward splatting; the choices
+  are in `temporal_alignment_error`.
+* `tae_release` / `tae_release_tol`: the DriveMVS release's corrected TAE (backward lookup with
+  bilinear inverse depth, RELEASE §10), without and with the 0.25 occlusion tolerance; in
+  `release_tae_pair` and `release_temporal_alignment_error`.
 """
 
 from __future__ import annotations
@@ -34,6 +43,7 @@ from typing import Any, Iterable, Mapping, Sequence
 import jax
 import jax.numpy as jnp
 import numpy as np
+from scipy import ndimage
 
 from drivemvs_jax import conventions
 from drivemvs_jax.geometry import cameras
@@ -44,6 +54,15 @@ Array = Any
 METRIC_NAMES = ("mae", "abs_rel", "tau", "delta2", "delta3", "rmse", "sq_rel")
 # Metrics reported in percent.
 PERCENT_METRICS = ("abs_rel", "tau", "delta2", "delta3")
+# Suffix of the metrics on pixels away from the prompts (`depth_metrics_np`).
+NP_SUFFIX = "_np"
+NP_METRIC_NAMES = tuple(k + NP_SUFFIX for k in METRIC_NAMES)
+# The release's exclusion radius around prompt pixels: a 5x5 max-pool (RELEASE §10).
+NEAR_PROMPT_RADIUS = 2
+# The release's occlusion tolerance of `tae_tol` (RELEASE §10); our key is `tae_release_tol`.
+RELEASE_TAE_TOLERANCE = 0.25
+# Keys of the per-sequence TAEs (percent) that MetricAccumulator.add_tae accepts.
+TAE_NAMES = ("tae", "tae_release", "tae_release_tol")
 
 
 # ------------------------------------------------------------------------------------------
@@ -183,6 +202,67 @@ def depth_metrics_jnp(pred: Array, gt: Array, mask: Array | None = None, *,
     if mask.shape != gt.shape:
       raise ValueError(f"depth_metrics_jnp: mask shape {mask.shape} != gt shape {gt.shape}")
   return _per_image_metrics(jnp, pred, gt, mask, min_depth, max_depth)
+
+
+# ------------------------------------------------------------------------------------------
+# Metrics away from the prompts (*_np)
+# ------------------------------------------------------------------------------------------
+
+
+def near_prompt_mask(prompt: Array, radius: int = NEAR_PROMPT_RADIUS) -> np.ndarray:
+  """Pixels within Chebyshev distance `radius` of a valid prompt pixel.
+
+  The release's `max_pool2d(prompt > 0, 2r + 1, stride 1, padding r)`: max-pool pads with -inf,
+  so pixels near the border only see the in-image part of their window (= zero padding here).
+
+  Args:
+    prompt: `[..., H, W]` sparse depth (m); valid where finite and > 0.
+    radius: half-size of the square window in pixels (>= 0; 0 = the prompt pixels themselves).
+
+  Returns:
+    `[..., H, W]` bool.
+  """
+  prompt = np.asarray(prompt)
+  if prompt.ndim < 2:
+    raise ValueError(f"near_prompt_mask: prompt needs [..., H, W], got {prompt.shape}")
+  radius = int(radius)
+  if radius < 0:
+    raise ValueError(f"near_prompt_mask: radius must be >= 0, got {radius}")
+  with np.errstate(invalid="ignore"):
+    valid = np.isfinite(prompt) & (prompt > 0)
+  size = (1,) * (prompt.ndim - 2) + (2 * radius + 1, 2 * radius + 1)
+  return ndimage.maximum_filter(valid, size=size, mode="constant", cval=False)
+
+
+def depth_metrics_np(pred: Array, gt: Array, mask: Array | None = None,
+                     prompt: Array | None = None, radius: int = NEAR_PROMPT_RADIUS, *,
+                     min_depth: float = conventions.EVAL_MIN_DEPTH,
+                     max_depth: float | None = None) -> dict[str, np.ndarray]:
+  """`depth_metrics` on GT pixels farther than `radius` px from every valid prompt pixel.
+
+  Args:
+    pred: `[..., h, w]` predicted depth (m), nearest-upsampled to the GT size if it differs.
+    gt: `[..., H, W]` ground-truth depth (m).
+    mask: optional `[..., H, W]` bool, ANDed with the GT validity.
+    prompt: `[..., H, W]` prompt depth of the reference view at the GT resolution (the
+      release's `full_res_prompt`). None: nothing is excluded and the values equal the plain
+      metrics, as the release reports when a dataset has no full-resolution prompt.
+    radius: exclusion radius in pixels (the release's 2 = its 5x5 max-pool).
+
+  Returns:
+    dict of `[...]` float64 arrays keyed `NP_METRIC_NAMES` (`mae_np`, `abs_rel_np`, `tau_np`,
+    ...) and `valid_px_np`.
+  """
+  gt_shape = np.shape(gt)
+  keep = None if mask is None else np.asarray(mask, dtype=bool)
+  if prompt is not None:
+    prompt = np.asarray(prompt)
+    if prompt.shape != gt_shape:
+      raise ValueError(f"depth_metrics_np: prompt shape {prompt.shape} != gt shape {gt_shape}")
+    far = ~near_prompt_mask(prompt, radius)
+    keep = far if keep is None else keep & far
+  plain = depth_metrics(pred, gt, keep, min_depth=min_depth, max_depth=max_depth)
+  return {k + NP_SUFFIX: v for k, v in plain.items()}
 
 
 # ------------------------------------------------------------------------------------------
@@ -329,6 +409,200 @@ def temporal_alignment_error(depths: Array, K: Array, cam_T_world: Array,
 
 
 # ------------------------------------------------------------------------------------------
+# The release's corrected TAE (backward lookup)
+# ------------------------------------------------------------------------------------------
+
+
+def _bilinear_zero_padded(image: np.ndarray, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+  """Bilinear samples of `image [H, W]` at pixel-index coordinates `x, y [P]` (float64).
+
+  Out-of-image neighbours contribute 0 with their weight: `grid_sample(padding_mode="zeros")`.
+  """
+  height, width = image.shape
+  x0 = np.floor(x)
+  y0 = np.floor(y)
+  wx1 = x - x0
+  wy1 = y - y0
+  # Far-away coordinates only need to stay out of the image; clipping keeps int casts safe.
+  x0 = np.clip(x0, -2, width + 1).astype(np.int64)
+  y0 = np.clip(y0, -2, height + 1).astype(np.int64)
+  out = np.zeros(x.shape, dtype=np.float64)
+  for dy, wy in ((0, 1.0 - wy1), (1, wy1)):
+    for dx, wx in ((0, 1.0 - wx1), (1, wx1)):
+      xi, yi = x0 + dx, y0 + dy
+      inside = (xi >= 0) & (xi < width) & (yi >= 0) & (yi < height)
+      values = image[np.where(inside, yi, 0), np.where(inside, xi, 0)]
+      out += np.where(inside, wx * wy * values, 0.0)
+  return out
+
+
+def release_lookup(depth: Array, K: Array, other_T_cam: Array,
+                   other_depth: Array) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+  """For every pixel, the depth of its 3D point in the other camera and the other map's depth.
+
+  The release's `lookup_depth` (RELEASE §10), float64. Each pixel is lifted at (u + 0.5, v + 0.5)
+  with its own depth (1 where invalid, so every value stays finite), moved by `other_T_cam` and
+  projected: `expected` = z in the other camera, continuous coordinates x = q_x / q_z - 0.5,
+  y = q_y / q_z - 0.5 (q_z clamped at 1e-6). `observed` = 1 / bilinear(1 / other_depth) at
+  (x, y), with invalid other pixels at 0 inverse depth, zero padding and the clamp at 1e-9 (so
+  1e9 where nothing supports it). Valid: z > 1e-6, 0 <= x <= W - 1, 0 <= y <= H - 1, own depth
+  valid and bilinear(other validity) > 0.999 (all four neighbours that carry weight are valid).
+
+  Args:
+    depth: `[H, W]` depth (m) of this frame; valid where finite and > 0.
+    K: `[3, 3]` intrinsics used for lifting and projecting.
+    other_T_cam: `[4, 4]` pose of this camera in the other (maps points here to there).
+    other_depth: `[H, W]` depth (m) of the other frame.
+
+  Returns:
+    expected, observed `[H, W]` float64 and valid `[H, W]` bool.
+  """
+  depth = np.asarray(depth, dtype=np.float64)
+  other = np.asarray(other_depth, dtype=np.float64)
+  K = np.asarray(K, dtype=np.float64)
+  T = np.asarray(other_T_cam, dtype=np.float64)
+  height, width = depth.shape
+  if other.shape != depth.shape:
+    raise ValueError(f"release_lookup: depth shapes differ: {depth.shape} vs {other.shape}")
+  with np.errstate(invalid="ignore"):
+    own_valid = np.isfinite(depth) & (depth > 0)
+    other_valid = np.isfinite(other) & (other > 0)
+  rows, cols = np.meshgrid(np.arange(height, dtype=np.float64),
+                           np.arange(width, dtype=np.float64), indexing="ij")
+  pix = np.stack([cols + 0.5, rows + 0.5, np.ones_like(cols)], axis=0).reshape(3, -1)
+  safe_depth = np.where(own_valid, depth, 1.0).reshape(1, -1)
+  points = (np.linalg.inv(K) @ pix) * safe_depth
+  points = T[:3, :3] @ points + T[:3, 3:4]
+  proj = K @ points
+  expected = proj[2]
+  safe_z = np.maximum(expected, 1e-6)
+  x = proj[0] / safe_z - 0.5
+  y = proj[1] / safe_z - 0.5
+  inside = (expected > 1e-6) & (x >= 0) & (x <= width - 1) & (y >= 0) & (y <= height - 1)
+  # grid_sample(align_corners=False) normalises g = 2 (x + 0.5) / W - 1 and unnormalises
+  # ((g + 1) W - 1) / 2: the round trip is x up to rounding, kept for bit-level parity.
+  x_s = ((2.0 * (x + 0.5) / width - 1.0 + 1.0) * width - 1.0) / 2.0
+  y_s = ((2.0 * (y + 0.5) / height - 1.0 + 1.0) * height - 1.0) / 2.0
+  inv_other = np.where(other_valid, 1.0 / np.maximum(np.where(other_valid, other, 1.0), 1e-6),
+                       0.0)
+  inv_observed = _bilinear_zero_padded(inv_other, x_s, y_s)
+  support = _bilinear_zero_padded(other_valid.astype(np.float64), x_s, y_s)
+  observed = 1.0 / np.maximum(inv_observed, 1e-9)
+  valid = inside & (support > 0.999) & own_valid.reshape(-1)
+  shape = (height, width)
+  return expected.reshape(shape), observed.reshape(shape), valid.reshape(shape)
+
+
+def _release_one_way(depth: np.ndarray, other_depth: np.ndarray, K: np.ndarray,
+                     other_T_cam: np.ndarray, tolerance: float | None) -> float | None:
+  """Mean relative error of one direction; None when no pixel is left."""
+  expected, observed, valid = release_lookup(depth, K, other_T_cam, other_depth)
+  if not valid.any():
+    return None
+  error = np.abs(expected[valid] - observed[valid]) / observed[valid]
+  if tolerance is not None:
+    error = error[error < tolerance]
+    if error.size == 0:
+      return None
+  return float(np.mean(error))
+
+
+def release_tae_pair(depth_a: Array, depth_b: Array, K: Array, b_T_a: Array,
+                     tolerance: float | None = None) -> float | None:
+  """The release's corrected TAE of one frame pair, a fraction (RELEASE §10).
+
+  `one_way(a -> b)`: every pixel of a is looked up in b (`release_lookup`), error =
+  |expected - observed| / observed over the valid pixels, errors >= `tolerance` dropped if given
+  (occlusions, moving objects), mean. The result is the average of `one_way(a -> b, b_T_a)` and
+  `one_way(b -> a, inv(b_T_a))`. No GT, no scale/shift alignment: metric consistency counts.
+
+  Args:
+    depth_a, depth_b: `[H, W]` predicted depth (m) of the two frames.
+    K: `[3, 3]` intrinsics shared by both directions (the release passes frame a's).
+    b_T_a: `[4, 4]` pose of camera a in camera b (`cam_T_world_b @ world_T_cam_a`).
+    tolerance: None (the release's `tae`) or e.g. 0.25 (its `tae_tol`).
+
+  Returns:
+    float (fraction, not percent), or None when either direction has no pixel left.
+  """
+  depth_a = np.asarray(depth_a, dtype=np.float64)
+  depth_b = np.asarray(depth_b, dtype=np.float64)
+  if depth_a.ndim != 2 or depth_a.shape != depth_b.shape:
+    raise ValueError(f"release_tae_pair: depths must be two [H, W] maps of one size, got "
+                     f"{depth_a.shape} and {depth_b.shape}")
+  K = np.asarray(K, dtype=np.float64)
+  b_T_a = np.asarray(b_T_a, dtype=np.float64)
+  if K.shape != (3, 3) or b_T_a.shape != (4, 4):
+    raise ValueError(f"release_tae_pair: K must be [3,3] and b_T_a [4,4], got {K.shape}, "
+                     f"{b_T_a.shape}")
+  forward = _release_one_way(depth_a, depth_b, K, b_T_a, tolerance)
+  backward = _release_one_way(depth_b, depth_a, K, np.linalg.inv(b_T_a), tolerance)
+  if forward is None or backward is None:
+    return None
+  return 0.5 * (forward + backward)
+
+
+def release_tae_pairs(depths: Array, K: Array, cam_T_world: Array,
+                      tolerance: float | None = None) -> list[float | None]:
+  """`release_tae_pair` (fractions) of the consecutive pairs (k, k + 1) of a sequence.
+
+  `b_T_a = cam_T_world[k+1] @ inv(cam_T_world[k])` in float64 and frame k's K, as the release's
+  evaluate.py. The release averages over all pairs of a dataset: callers that want that
+  weighting pool these lists instead of averaging `release_temporal_alignment_error`.
+
+  Args:
+    depths: `[T, H, W]` predicted depth (m), T >= 2.
+    K: `[3, 3]` or `[T, 3, 3]` intrinsics at H x W.
+    cam_T_world: `[T, 4, 4]` extrinsics.
+    tolerance: None or the occlusion tolerance.
+
+  Returns:
+    `T - 1` entries, None for a pair without a comparable pixel.
+  """
+  depths = np.asarray(depths, dtype=np.float64)
+  if depths.ndim != 3 or depths.shape[0] < 2:
+    raise ValueError(
+        f"release_temporal_alignment_error: depths must be [T>=2, H, W], got {depths.shape}")
+  num = depths.shape[0]
+  K = np.asarray(K, dtype=np.float64)
+  if K.shape == (3, 3):
+    K = np.broadcast_to(K, (num, 3, 3))
+  if K.shape != (num, 3, 3):
+    raise ValueError(
+        f"release_temporal_alignment_error: K must be [3,3] or [{num},3,3], got {K.shape}")
+  cam_T_world = np.asarray(cam_T_world, dtype=np.float64)
+  if cam_T_world.shape != (num, 4, 4):
+    raise ValueError(f"release_temporal_alignment_error: cam_T_world must be [{num},4,4], got "
+                     f"{cam_T_world.shape}")
+  return [release_tae_pair(depths[k], depths[k + 1], K[k],
+                           cam_T_world[k + 1] @ np.linalg.inv(cam_T_world[k]), tolerance)
+          for k in range(num - 1)]
+
+
+def release_temporal_alignment_error(depths: Array, K: Array, cam_T_world: Array,
+                                     tolerance: float | None = None) -> float | None:
+  """The release's corrected TAE (%) of a depth sequence: mean of `release_tae_pairs` x 100.
+
+  Same inputs as `temporal_alignment_error` so both can be reported side by side (`tae` there,
+  `tae_release` without and `tae_release_tol` with `RELEASE_TAE_TOLERANCE` here). Pairs without
+  a comparable pixel (None) are skipped, as the release skips them when averaging.
+
+  Args:
+    depths: `[T, H, W]` predicted depth (m), T >= 2.
+    K: `[3, 3]` or `[T, 3, 3]` intrinsics at H x W (frame k's K serves pair (k, k + 1)).
+    cam_T_world: `[T, 4, 4]` extrinsics.
+    tolerance: None, or the occlusion tolerance (0.25 for `tae_release_tol`).
+
+  Returns:
+    TAE in percent, or None when no pair had a comparable pixel.
+  """
+  per_pair = [v for v in release_tae_pairs(depths, K, cam_T_world, tolerance) if v is not None]
+  if not per_pair:
+    return None
+  return 100.0 * float(np.mean(per_pair))
+
+
+# ------------------------------------------------------------------------------------------
 # Accumulation over a dataset
 # ------------------------------------------------------------------------------------------
 
@@ -339,7 +613,10 @@ class MetricAccumulator:
   Usage:
     acc = MetricAccumulator()
     acc.add(depth_metrics(pred, gt), meta=[{"scene": "s0", "frame": 3}, ...])
+    # optional: the *_np metrics of the same images, merged into one dict
+    acc.add({**depth_metrics(pred, gt), **depth_metrics_np(pred, gt, prompt=prompt)})
     acc.add_tae("s0", temporal_alignment_error(...))
+    acc.add_tae("s0", release_temporal_alignment_error(...), key="tae_release")
     acc.summary()       # {"mae": ..., "abs_rel": ..., "tae": ..., "num_images": ..., ...}
     acc.write_csv(path) # one row per image
 
@@ -349,21 +626,29 @@ class MetricAccumulator:
 
   def __init__(self):
     self._rows: list[dict[str, Any]] = []
-    self._tae: list[tuple[str, float]] = []
+    self._tae: dict[str, list[tuple[str, float | None]]] = {k: [] for k in TAE_NAMES}
 
   def add(self, metrics: Mapping[str, Array], meta: Sequence[Mapping[str, Any]] | None = None):
     """Adds a batch of per-image metrics (`depth_metrics` output; arrays of any shape `[...]`).
 
     Args:
-      metrics: dict with METRIC_NAMES and `valid_px`, each `[...]` (flattened in C order).
+      metrics: dict with METRIC_NAMES and `valid_px`, each `[...]` (flattened in C order);
+        optionally also all of NP_METRIC_NAMES and `valid_px_np` (`depth_metrics_np`).
       meta: optional per-image host metadata (scene id, frame id, condition), one dict per image
         in the same flattened order; its keys become CSV columns.
     """
     missing = [k for k in METRIC_NAMES + ("valid_px",) if k not in metrics]
     if missing:
       raise KeyError(f"MetricAccumulator.add: metrics lack keys {missing}")
-    flat = {k: np.asarray(metrics[k], dtype=np.float64).reshape(-1)
-            for k in METRIC_NAMES + ("valid_px",)}
+    keys = METRIC_NAMES + ("valid_px",)
+    np_keys = NP_METRIC_NAMES + ("valid_px" + NP_SUFFIX,)
+    present_np = [k for k in np_keys if k in metrics]
+    if present_np and len(present_np) != len(np_keys):
+      raise KeyError(f"MetricAccumulator.add: metrics lack keys "
+                     f"{[k for k in np_keys if k not in metrics]}")
+    if present_np:
+      keys = keys + np_keys
+    flat = {k: np.asarray(metrics[k], dtype=np.float64).reshape(-1) for k in keys}
     num = flat["valid_px"].shape[0]
     if any(v.shape[0] != num for v in flat.values()):
       raise ValueError("MetricAccumulator.add: metric arrays have different sizes")
@@ -377,35 +662,71 @@ class MetricAccumulator:
       row: dict[str, Any] = dict(meta[i]) if meta is not None else {}
       row.update({k: float(flat[k][i]) for k in flat})
       row["valid_px"] = int(round(flat["valid_px"][i]))
+      if present_np:
+        row["valid_px_np"] = int(round(flat["valid_px_np"][i]))
       self._rows.append(row)
 
-  def add_tae(self, sequence_id: str, tae_percent: float):
-    """Records the TAE (%) of one sequence; the summary averages sequences equally."""
-    if not math.isfinite(tae_percent):
+  def add_tae(self, sequence_id: str, tae_percent: float | None, key: str = "tae"):
+    """Records a TAE (%) of one sequence; the summary averages sequences equally.
+
+    Args:
+      sequence_id: name of the sequence.
+      tae_percent: the value; None (the release TAE of a sequence without any comparable pixel)
+        is counted as skipped, only for the release keys.
+      key: one of TAE_NAMES: "tae" (VDA-style), "tae_release", "tae_release_tol".
+    """
+    if key not in TAE_NAMES:
+      raise ValueError(f"MetricAccumulator.add_tae: key must be one of {TAE_NAMES}, got {key!r}")
+    if tae_percent is None and key == "tae":
+      raise ValueError(f"MetricAccumulator.add_tae: TAE of {sequence_id!r} is None")
+    if tae_percent is not None and not math.isfinite(tae_percent):
       raise ValueError(f"MetricAccumulator.add_tae: TAE of {sequence_id!r} is {tae_percent}")
-    self._tae.append((str(sequence_id), float(tae_percent)))
+    value = None if tae_percent is None else float(tae_percent)
+    self._tae[key].append((str(sequence_id), value))
 
   @property
   def rows(self) -> list[dict[str, Any]]:
     """Per-image rows (metadata + metrics + valid_px)."""
     return list(self._rows)
 
-  def summary(self) -> dict[str, float]:
-    """Frame averages over images with valid pixels, counts, and the mean TAE over sequences."""
+  def summary(self) -> dict[str, float | None]:
+    """Frame averages over images with valid pixels, counts, and the mean TAEs over sequences.
+
+    Keys: METRIC_NAMES, `num_images`, `num_images_skipped`; with *_np rows also NP_METRIC_NAMES
+    (over the images with `valid_px_np > 0`) and `num_images_np`; per recorded TAE key `k`:
+    `k` and (for "tae") `num_sequences` or (release keys) `num_sequences_k` and
+    `num_sequences_k_skipped`.
+    """
     used = [r for r in self._rows if r["valid_px"] > 0]
     out: dict[str, float] = {}
     for k in METRIC_NAMES:
       out[k] = float(np.mean([r[k] for r in used])) if used else 0.0
     out["num_images"] = len(used)
     out["num_images_skipped"] = len(self._rows) - len(used)
-    if self._tae:
-      out["tae"] = float(np.mean([t for _, t in self._tae]))
-      out["num_sequences"] = len(self._tae)
+    if any("valid_px_np" in r for r in self._rows):
+      used_np = [r for r in self._rows if r.get("valid_px_np", 0) > 0]
+      for k in NP_METRIC_NAMES:
+        out[k] = float(np.mean([r[k] for r in used_np])) if used_np else 0.0
+      out["num_images_np"] = len(used_np)
+    for key, entries in self._tae.items():
+      values = [t for _, t in entries if t is not None]
+      if not entries:
+        continue
+      if key == "tae":
+        out["tae"] = float(np.mean(values))
+        out["num_sequences"] = len(values)
+      else:
+        # Only None entries: no value (not 0, which would read as perfect consistency).
+        out[key] = float(np.mean(values)) if values else None
+        out[f"num_sequences_{key}"] = len(values)
+        out[f"num_sequences_{key}_skipped"] = len(entries) - len(values)
     return out
 
   def write_csv(self, path: str | os.PathLike):
     """Writes one row per image. Columns: metadata keys (first-seen order), then metrics."""
     metric_cols = list(METRIC_NAMES) + ["valid_px"]
+    if any("valid_px_np" in r for r in self._rows):
+      metric_cols += list(NP_METRIC_NAMES) + ["valid_px_np"]
     meta_cols: list[str] = []
     for r in self._rows:
       for k in r:
