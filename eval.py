@@ -8,11 +8,19 @@ r"""Evaluates checkpoints and baselines on benchmark suites and robustness sweep
   python eval.py --config configs/tiny.py --baseline densify_nearest --out out/x \
       --config.eval.max_frames=16 --config.eval.clips_dir=my_clips --suite clips
 
+  python eval.py --config configs/tiny.py --workdir runs/tiny --out out/modes \
+      --suite synthetic --config.eval.prompt_mode=all --config.eval.depth_range=heuristic \
+      --config.eval.synthetic.gt=lidar64    # one row per prompt mode, LiDAR-pixel GT
+
 `--workdir` (repeatable) loads the latest checkpoint of a run (or `--step N`); `--baseline`
-(repeatable: densify_nearest, densify_linear, constant) needs no network and no workdir.
-Without `--suite` the config's `eval.suites` run. Suite names, config keys under
-`config.eval` and the output files are documented in `drivemvs_jax/evaluate.py`.
+(repeatable: densify_nearest, densify_linear, constant, densify_*_ref) needs no network and no
+workdir. Without `--suite` the config's `eval.suites` run. Suite names, config keys under
+`config.eval` (prompt_mode, depth_range, synthetic.gt, ...) and the output files are
+documented in `drivemvs_jax/evaluate.py`. A bad suite, baseline or eval switch value prints one
+line naming it and the choices (no traceback) and exits with status 2.
 """
+
+import sys
 
 from absl import app
 from absl import flags
@@ -25,7 +33,8 @@ _CONFIG = config_flags.DEFINE_config_file(
     lock_config=False)
 _WORKDIR = flags.DEFINE_multi_string("workdir", [], "Training run(s) to evaluate.")
 _BASELINE = flags.DEFINE_multi_string("baseline", [], "Baseline(s): densify_nearest, "
-                                      "densify_linear, constant.")
+                                      "densify_linear, constant, densify_nearest_ref, "
+                                      "densify_linear_ref.")
 _OUT = flags.DEFINE_string("out", None, "Output folder (metrics.json, frames.csv, pictures).")
 _SUITE = flags.DEFINE_multi_string("suite", [], "Suite(s); sweeps as NAME or NAME:BASE.")
 _STEP = flags.DEFINE_integer("step", None, "Checkpoint step (default: latest).")
@@ -35,8 +44,12 @@ flags.mark_flag_as_required("out")
 def main(argv):
   if len(argv) > 1:
     raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  evaluate.main(_CONFIG.value, _OUT.value, workdirs=_WORKDIR.value, baselines=_BASELINE.value,
-                suites=_SUITE.value, step=_STEP.value)
+  try:
+    evaluate.main(_CONFIG.value, _OUT.value, workdirs=_WORKDIR.value,
+                  baselines=_BASELINE.value, suites=_SUITE.value, step=_STEP.value)
+  except evaluate.EvalConfigError as e:
+    print(f"eval.py: error: {e}", file=sys.stderr)
+    sys.exit(2)
 
 
 if __name__ == "__main__":

@@ -12,12 +12,17 @@ Every class here follows `drivemvs_jax.evaluate.Predictor`: a `name` and
   interpolation is exact on planar surfaces (roads, walls) inside the triangulation. Outside
   the prompts' convex hull the nearest prompt value fills in. Fewer than 3 prompt pixels, or
   collinear ones, fall back to nearest.
-* With no prompt at all in a reference view (the blind-view suite) both return the constant
-  geometric mean of the clip's depth range, `sqrt(d_min * d_max)`.
+* What is densified is the same prompts a model gets: the reference view's prompt where the
+  prompt mode keeps it, and, at the pixels where the reference has no return, the source views'
+  prompts transferred into the reference view (`geometry.prompt_transfer.
+  transfer_source_prompts`, nearest over the sources; what the model takes as its second
+  prompt input). So in prompt mode `src_only` (and the blind suite) the densification still has
+  metric cues. `densify_nearest_ref` / `densify_linear_ref` densify the reference prompt only
+  (this module's rule before the prompt modes).
+* With no prompt left at all in a reference view both return the constant geometric mean of
+  the clip's depth range, `sqrt(d_min * d_max)`.
 * `constant`: that geometric mean everywhere (or a given value); `oracle`: the ground truth
   times a factor, for tests of the evaluation plumbing.
-
-Only the reference view's prompt (`prompt[:, :, 0]`) is used.
 """
 
 from __future__ import annotations
@@ -96,15 +101,57 @@ def geometric_mean_range(depth_range: np.ndarray) -> np.ndarray:
   return np.sqrt(depth_range[:, 0] * depth_range[:, 1])
 
 
-class DensifyPredictor:
-  """Densifies the reference view's prompt of every frame (`densify_nearest` / `_linear`)."""
+_TRANSFER_JIT = None
 
-  def __init__(self, method: str = "linear", name: str | None = None, space: str = "inverse"):
+
+def transferred_source_prompts(arrays: Mapping[str, np.ndarray]) -> np.ndarray:
+  """`[B,T,H,W]` float32: the source views' prompts transferred into each reference view.
+
+  `transfer_source_prompts` with `ref_T_src = cam_T_world[ref] @ inv(cam_T_world[src])` and
+  the batch's `view_valid`; 0 where no source contributes (and everywhere without sources).
+  """
+  global _TRANSFER_JIT
+  prompt = np.asarray(arrays["prompt"])
+  b, t, v, h, w = prompt.shape
+  if v < 2:
+    return np.zeros((b, t, h, w), np.float32)
+  if _TRANSFER_JIT is None:
+    import jax  # pylint: disable=g-import-not-at-top
+    from drivemvs_jax.geometry import prompt_transfer  # pylint: disable=g-import-not-at-top
+    _TRANSFER_JIT = jax.jit(prompt_transfer.transfer_source_prompts)
+  cam_T_world = np.asarray(arrays["cam_T_world"], np.float64)
+  ref_T_src = cam_T_world[:, :, :1] @ np.linalg.inv(cam_T_world[:, :, 1:])   # [B,T,N,4,4]
+  K = np.asarray(arrays["K"], np.float32)
+  n = v - 1
+  _, transfer = _TRANSFER_JIT(prompt[:, :, 1:].reshape(b * t, n, h, w),
+                          K[:, :, 1:].reshape(b * t, n, 3, 3), K[:, :, 0].reshape(b * t, 3, 3),
+                          ref_T_src.reshape(b * t, n, 4, 4).astype(np.float32),
+                          np.asarray(arrays["view_valid"], bool)[:, :, 1:].reshape(b * t, n))
+  return np.asarray(transfer, np.float32).reshape(b, t, h, w)
+
+
+def model_prompts(arrays: Mapping[str, np.ndarray]) -> np.ndarray:
+  """`[B,T,H,W]`: the reference prompt where it has a return, else the transferred sources'."""
+  ref = np.asarray(arrays["prompt"])[:, :, 0]
+  return np.where(_valid(ref), ref, transferred_source_prompts(arrays)).astype(np.float32)
+
+
+class DensifyPredictor:
+  """Densifies the prompts a model gets in every frame (`densify_nearest` / `_linear`).
+
+  `transfer=True` (default): the reference prompt plus, where it has no return, the source
+  prompts transferred into the reference view (module docstring); False: the reference prompt
+  only.
+  """
+
+  def __init__(self, method: str = "linear", name: str | None = None, space: str = "inverse",
+               transfer: bool = True):
     if method not in ("nearest", "linear"):
       raise ValueError(f"densify method: expected 'nearest' or 'linear', found {method!r}")
     self.method = method
     self.space = space
-    self.name = name or f"densify_{method}"
+    self.transfer = bool(transfer)
+    self.name = name or f"densify_{method}" + ("" if self.transfer else "_ref")
 
   def densify(self, prompt: np.ndarray, fill: float) -> np.ndarray:
     """One `[H,W]` map; `fill` when the prompt is empty."""
@@ -113,17 +160,19 @@ class DensifyPredictor:
     return densify_linear(prompt, fill, self.space)
 
   def predict(self, arrays: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
-    """`{"depth": [B,T,H,W]}` from `arrays["prompt"][:, :, 0]` and `arrays["depth_range"]`."""
+    """`{"depth": [B,T,H,W]}` from the batch's prompts (`model_prompts`, or the reference
+    prompt with `transfer=False`) and `arrays["depth_range"]` (the fill)."""
     prompt = np.asarray(arrays["prompt"])
     if prompt.ndim != 5:
       raise ValueError(f"{self.name}: batch['prompt'] expected [B,T,V,H,W], found "
                        f"{prompt.shape}")
+    sparse = model_prompts(arrays) if self.transfer else prompt[:, :, 0]
     fills = geometric_mean_range(arrays["depth_range"])
     b, t = prompt.shape[:2]
     out = np.zeros((b, t) + prompt.shape[3:], np.float32)
     for i in range(b):
       for j in range(t):
-        out[i, j] = self.densify(prompt[i, j, 0], float(fills[i]))
+        out[i, j] = self.densify(sparse[i, j], float(fills[i]))
     return {"depth": out}
 
 
@@ -161,6 +210,8 @@ class OraclePredictor:
 BASELINES: dict[str, Callable[[], Any]] = {
     "densify_nearest": lambda: DensifyPredictor("nearest"),
     "densify_linear": lambda: DensifyPredictor("linear"),
+    "densify_nearest_ref": lambda: DensifyPredictor("nearest", transfer=False),
+    "densify_linear_ref": lambda: DensifyPredictor("linear", transfer=False),
     "constant": ConstantPredictor,
     "oracle": OraclePredictor,
 }
@@ -174,4 +225,5 @@ def make_baseline(name: str):
 
 
 __all__ = ["BASELINES", "ConstantPredictor", "DensifyPredictor", "OraclePredictor",
-           "densify_linear", "densify_nearest", "geometric_mean_range", "make_baseline"]
+           "densify_linear", "densify_nearest", "geometric_mean_range", "make_baseline",
+           "model_prompts", "transferred_source_prompts"]

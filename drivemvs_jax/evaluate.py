@@ -9,6 +9,19 @@ runs on the same batches. Metrics come from `drivemvs_jax.metrics` (per image ov
 prediction nearest-upsampled to the GT size, then the mean over images; TAE over consecutive
 frames of each scene, averaged over scenes).
 
+Each batch then goes through, per prompt mode of `eval.prompt_mode` (RELEASE.md §7, §10):
+  1. the mode (`data.prompt_modes.apply_prompt_mode`): `both` keeps every view's prompt,
+     `cur_only` only the reference's, `src_only` only the sources', `none` none; `all` runs the
+     four modes one after the other and reports one row per mode;
+  2. the depth range of each clip, recomputed from the batch as the mode left it with the rule
+     `eval.depth_range` (`drivemvs_jax.eval_depth_range`: auto, prompt, heuristic, gt, fixed,
+     mvsanywhere); frames.csv logs the range and the rule actually used per clip;
+  3. the suite's own prompt change (`blind`: mode src_only on top, range re-derived;
+     `noprompt`: mode none on top, range kept);
+  4. every predictor; `*_np` metrics exclude GT pixels within `eval.np_radius` px of a valid
+     reference prompt pixel of what the predictors got (equal to the plain metrics when the
+     reference view has no prompt, as the release).
+
 Predictors
 ----------
 Anything with a `name` and `predict(arrays) -> {"depth": [B,T,H,W] float32 metres, ...}` (the
@@ -31,10 +44,18 @@ Suites (`--suite` names)
   beams[:BASE]         sweep: prompts of `eval.beams_sweep` = 64, 32, 16, 8, 4 beams
   occlusion[:BASE]     sweep: the lowest `ratio` of the (already downsampled) beams removed,
                        `eval.occlusion_sweep` = 0, 0.25, 0.5, 0.75 (paper Fig. 5b)
-  blind[:BASE]         the reference view's prompt removed, prompts on sources only
+  blind[:BASE]         the reference view's prompt removed, prompts on sources only (prompt
+                       mode src_only on top of `eval.prompt_mode`, range re-derived)
   noprompt[:BASE]      every prompt removed but the depth range kept (it still comes from the
-                       prompts): isolates how much the network itself uses the LiDAR
+                       prompts): isolates how much the network itself uses the LiDAR (mode
+                       none on top of `eval.prompt_mode`; the mode `none` itself re-derives the
+                       range without prompts instead)
 BASE is any of the non-sweep suites (default `eval.sweep_base` = 'synthetic').
+
+The synthetic suites score against the dense rendered depth (`eval.synthetic.gt = 'dense'`) or,
+with `'lidar64'`, only at the pixels the frame's full 64-beam LiDAR sweep hits, projected into
+the reference view (as KITTI and DDAD are scored); the prompts are `eval.synthetic.beams` of
+those beams either way.
 
 Expected data for the real benchmarks
 -------------------------------------
@@ -53,13 +74,22 @@ Outputs in `out_dir`
 --------------------
 * `metrics.json`. With one predictor: `{suite: metrics}`, sweeps `{suite: {setting: metrics}}`.
   With several predictors a predictor level is inserted under the suite: `{suite: {predictor:
-  metrics}}`, sweeps `{suite: {predictor: {setting: metrics}}}`. `metrics` holds `MAE` (m),
-  `AbsRel` (%), `tau` (% of pixels with max(d/gt, gt/d) < 1.25), `TAE` (%, when computed),
-  `frames` (images with valid GT), `frames_skipped`, `sequences`, `delta2`, `delta3` (%),
-  `rmse` (m), `sq_rel` (m), and for sweep settings the swept value (`beams` / `occlusion`).
-  Setting keys are `"64"`, `"32"`, ... (beams) and `"0"`, `"0.25"`, ... (occlusion ratio).
-* `frames.csv`: one row per (suite, setting, predictor, frame): source, scene, frame id, t,
-  clip, condition and the per-image metrics.
+  metrics}}`, sweeps `{suite: {predictor: {setting: metrics}}}`. With `eval.prompt_mode` other
+  than `both` the suite keys carry the mode, `"synthetic[src_only]"` (with `all` one key per
+  mode, `"synthetic[both]"` ... `"synthetic[none]"`). `metrics` holds `MAE` (m), `AbsRel` (%),
+  `tau` (% of pixels with max(d/gt, gt/d) < 1.25), `MAE_np`, `AbsRel_np`, `tau_np` (the same
+  away from the reference prompts), `TAE` (%, VDA-style: integer pixels, round-and-splat, as
+  before; also under `TAE_vda`), `TAE_release` and `TAE_release_tol` (%, the release's
+  corrected TAE without and with the 0.25 tolerance, the mean over all frame pairs with a
+  comparable pixel, counted in `TAE_release_pairs`), `frames` (images with valid GT),
+  `frames_skipped`, `frames_np`, `sequences`, `delta2`, `delta3` (%), `rmse` (m), `sq_rel`
+  (m), `prompt_mode`, `depth_range` (the rule asked for), and for sweep settings the swept
+  value (`beams` / `occlusion`). Setting keys are `"64"`, `"32"`, ... (beams) and `"0"`,
+  `"0.25"`, ... (occlusion ratio).
+* `frames.csv`: one row per (suite, setting, predictor, prompt mode, frame): source, scene,
+  frame id, t, clip, condition, `d_min`, `d_max` and `range_rule` (the clip's depth range and
+  the rule actually used: prompt / heuristic / gt / fixed; NaN and 'mvsanywhere' for a model
+  that computes its own range), the per-image metrics and their `*_np` twins.
 * `pictures/<suite>[/<setting>]/<scene>_<frame>.png`: image | prompt overlay | GT on top, then
   per predictor: depth | relative-error map | numbers; fixed colour scales
   (`drivemvs_jax.visualize`: inverse depth on 1-80 m, error 0-25 %).
@@ -69,12 +99,16 @@ Outputs in `out_dir`
 Config keys (`config.eval`, defaults in `default_eval_config`)
 ----------------------------------------------------------------
 suites, batch_size, max_frames (0 = all; rounded up to whole batches), num_pictures,
-depth_range ('prompt' | 'fixed' | 'mvsanywhere': the model's pose heuristic; the data side then
-uses 'prompt'), num_refinement_steps, output_keys, tae, seed, sweep_base, beams_sweep,
-occlusion_sweep, synthetic.{num_sequences, num_frames, render_hw, beams}, clips_dir,
-clips_beams, clips_prompt, clips_gt, clips_source_beams, kitti_root, kitti_split, kitti_beams,
-ddad_root, ddad_beams, waymo_root, waymo_beams, read_threads, worker_count, vis_depth_range,
-vis_error_max.
+prompt_mode ('both' | 'cur_only' | 'src_only' | 'none' | 'all'), depth_range ('auto':
+prompts when the clip has any, else the pose heuristic | 'prompt' | 'heuristic' | 'gt' | 'fixed'
+| 'mvsanywhere': the model's in-graph pose heuristic; `drivemvs_jax.eval_depth_range`),
+np_radius (2 px), tae_release_tolerance (0.25), num_refinement_steps, output_keys, tae, seed,
+sweep_base, beams_sweep, occlusion_sweep, synthetic.{num_sequences, num_frames, render_hw,
+beams, gt ('dense' | 'lidar64')}, clips_dir, clips_beams, clips_prompt, clips_gt,
+clips_source_beams, kitti_root, kitti_split, kitti_beams, ddad_root, ddad_beams, waymo_root,
+waymo_beams, read_threads, worker_count, vis_depth_range, vis_error_max. A bad value of a switch
+raises `EvalConfigError` (a ValueError) naming the key and the choices; eval.py prints it
+without a traceback and exits with status 2.
 """
 
 from __future__ import annotations
@@ -96,12 +130,13 @@ import numpy as np
 import tqdm
 
 from drivemvs_jax import batch as batch_lib
+from drivemvs_jax import eval_depth_range
 from drivemvs_jax import metrics as metrics_lib
 from drivemvs_jax import visualize
 from drivemvs_jax.data import config as data_config_lib
 from drivemvs_jax.data import pipeline
+from drivemvs_jax.data import prompt_modes
 from drivemvs_jax.data import sources as sources_lib
-from drivemvs_jax.data import transforms
 from drivemvs_jax.data.sources import base as sources_base
 from drivemvs_jax.geometry import lidar as lidar_lib
 
@@ -113,8 +148,14 @@ SWEEP_SUITES = ("beams", "occlusion")
 # Suites that modify the batches of a benchmark suite (`NAME[:BASE]`).
 PROMPT_SUITES = ("blind", "noprompt")
 SUITES = BENCHMARK_SUITES + SWEEP_SUITES + PROMPT_SUITES
+# `eval.synthetic.gt` -> the source's `gt`: dense rendered depth, or the full 64-beam sweep.
+SYNTHETIC_GT_VIEWS = {"dense": "depth", "lidar64": "lidar"}
 
 Arrays = Mapping[str, np.ndarray]
+
+
+class EvalConfigError(ValueError):
+  """A bad `config.eval` value or command-line choice; the message is one line naming it."""
 
 
 # ------------------------------------------------------------------------------------------
@@ -170,6 +211,8 @@ class ModelPredictor:
   Only the model inputs of the batch contract (`batch.REQUIRED_KEYS`) go to the device, never
   the ground truth. A batch smaller than the first one seen (the eval split's last batch) is
   padded by repeating its last element, so the step compiles once, and the outputs trimmed.
+  `uses_batch_range` is False when the model computes its own range (`eval.depth_range =
+  'mvsanywhere'`): frames.csv then logs no range for it.
   """
 
   def __init__(self, model, variables, config: ml_collections.ConfigDict | None = None,
@@ -177,6 +220,7 @@ class ModelPredictor:
     self.model = model
     self.variables = variables
     self.name = name
+    self.uses_batch_range = eval_config(config).depth_range != "mvsanywhere"
     self._step = make_eval_step(model, config)
     self._batch_size: int | None = None
 
@@ -252,10 +296,15 @@ def default_eval_config() -> ml_collections.ConfigDict:
   c.batch_size = 1
   c.max_frames = 0
   c.num_pictures = 4
-  c.depth_range = "prompt"          # 'prompt' | 'fixed' | 'mvsanywhere'
+  c.prompt_mode = "both"            # 'both' | 'cur_only' | 'src_only' | 'none' | 'all'
+  # 'auto' | 'prompt' | 'heuristic' | 'gt' | 'fixed' | 'mvsanywhere' (eval_depth_range);
+  # with prompts present 'auto' is 'prompt'.
+  c.depth_range = "auto"
+  c.np_radius = metrics_lib.NEAR_PROMPT_RADIUS
   c.num_refinement_steps = 0
   c.output_keys = ("depth",)
   c.tae = True
+  c.tae_release_tolerance = metrics_lib.RELEASE_TAE_TOLERANCE
   c.seed = 0
   c.read_threads = 2
   c.worker_count = 0
@@ -267,6 +316,7 @@ def default_eval_config() -> ml_collections.ConfigDict:
   c.synthetic.num_frames = 24
   c.synthetic.render_hw = (0, 0)    # (0, 0): render at config.data.image_hw
   c.synthetic.beams = 16            # prompts: 16 of the 64 beams, as KITTI
+  c.synthetic.gt = "dense"          # 'dense' | 'lidar64' (pixels of the full 64-beam sweep)
   c.clips_dir = ""
   c.clips_beams = 0                 # 0 keeps every beam of the clips' LiDAR
   c.clips_source_beams = 64
@@ -309,6 +359,31 @@ def with_defaults(config: ml_collections.ConfigDict | None) -> ml_collections.Co
 def eval_config(config: ml_collections.ConfigDict | None) -> ml_collections.ConfigDict:
   """`config.eval` with defaults filled in."""
   return with_defaults(config).eval
+
+
+def check_eval_config(config: ml_collections.ConfigDict | None) -> ml_collections.ConfigDict:
+  """`config.eval` (defaults filled in) after checking the switches; EvalConfigError otherwise.
+
+  Checked: `prompt_mode`, `depth_range`, `synthetic.gt`, `np_radius`, `tae_release_tolerance`.
+  """
+  ecfg = eval_config(config)
+  try:
+    prompt_modes.eval_modes(ecfg.prompt_mode, "eval.prompt_mode")
+  except ValueError as e:
+    raise EvalConfigError(f"{e} or all") from None
+  try:
+    eval_depth_range.check_rule(ecfg.depth_range, "eval.depth_range")
+  except ValueError as e:
+    raise EvalConfigError(str(e)) from None
+  if ecfg.synthetic.gt not in SYNTHETIC_GT_VIEWS:
+    raise EvalConfigError(f"eval.synthetic.gt={ecfg.synthetic.gt!r}: expected one of "
+                          f"{', '.join(SYNTHETIC_GT_VIEWS)}")
+  if not isinstance(ecfg.np_radius, int) or ecfg.np_radius < 0:
+    raise EvalConfigError(f"eval.np_radius={ecfg.np_radius!r}: expected an integer >= 0 (px)")
+  tol = ecfg.tae_release_tolerance
+  if not isinstance(tol, (int, float)) or not tol > 0:
+    raise EvalConfigError(f"eval.tae_release_tolerance={tol!r}: expected a number > 0")
+  return ecfg
 
 
 def load_config_file(spec: str) -> ml_collections.ConfigDict:
@@ -411,7 +486,9 @@ class Setting:
     suite: the suite name as requested (e.g. 'beams:kitti').
     label: the sweep setting ('' for plain suites), e.g. '16' or '0.25'.
     data_config: the data pipeline config whose eval split is read.
-    postprocess: `arrays -> arrays` applied to every batch before the predictors (e.g. blind).
+    postprocess: `arrays -> arrays` applied to every batch after the prompt mode and the depth
+      range, before the predictors; a `SuitePromptMode` (blind, noprompt) also reports the
+      range rule it used.
     sweep_key / sweep_value: the swept quantity ('beams' / 16), or None.
   """
   suite: str
@@ -459,15 +536,20 @@ def _base_source(name: str, config: ml_collections.ConfigDict) -> ml_collections
   if name.startswith("synthetic"):
     cond = name[len("synthetic_"):] if name != "synthetic" else ""
     if cond and cond not in data_config_lib.SYNTHETIC_CONDITIONS:
-      raise ValueError(f"suite {name!r}: unknown condition {cond!r}; expected one of "
+      raise EvalConfigError(f"suite {name!r}: unknown condition {cond!r}; expected one of "
                        f"{data_config_lib.SYNTHETIC_CONDITIONS}")
     render_hw = tuple(int(v) for v in ecfg.synthetic.render_hw)
     if not all(render_hw):
       render_hw = tuple(int(v) for v in dcfg.image_hw)
+    if ecfg.synthetic.gt not in SYNTHETIC_GT_VIEWS:
+      raise EvalConfigError(f"eval.synthetic.gt={ecfg.synthetic.gt!r}: expected one of "
+                            f"{', '.join(SYNTHETIC_GT_VIEWS)}")
+    # gt='lidar': the frame's whole sweep (all 64 beams) projected into the reference view.
     return sc("synthetic", num_sequences=int(ecfg.synthetic.num_sequences),
               num_frames=int(ecfg.synthetic.num_frames), image_hw=render_hw,
               conditions=(cond,) if cond else data_config_lib.SYNTHETIC_CONDITIONS,
-              beams=int(ecfg.synthetic.beams), prompt="lidar", gt="depth")
+              beams=int(ecfg.synthetic.beams), prompt="lidar",
+              gt=SYNTHETIC_GT_VIEWS[ecfg.synthetic.gt])
   if name == "clips":
     root = _clip_root(name, "clips_dir", ecfg.clips_dir,
                       "expected a clip folder or a folder of clip folders (DESIGN §8)")
@@ -488,7 +570,8 @@ def _base_source(name: str, config: ml_collections.ConfigDict) -> ml_collections
                       "drivemvs_jax.data.export_waymo --out ROOT`")
     return sc("waymo", root=root, beams=int(ecfg.waymo_beams), source_beams=64, prompt="lidar",
               gt="lidar")
-  raise ValueError(f"suite {name!r}: expected one of {SUITES} (sweeps as NAME or NAME:BASE)")
+  raise EvalConfigError(f"suite {name!r}: expected one of {SUITES} (sweeps as NAME or "
+                        "NAME:BASE)")
 
 
 def _data_config(config: ml_collections.ConfigDict, source: ml_collections.ConfigDict
@@ -505,34 +588,63 @@ def _data_config(config: ml_collections.ConfigDict, source: ml_collections.Confi
   return data
 
 
-def recompute_depth_range(arrays: dict[str, np.ndarray], data_config) -> dict[str, np.ndarray]:
-  """Re-derives `depth_range` from the batch's (changed) prompts with the eval rule."""
-  if data_config.depth_range.eval != "prompt":
-    return arrays
+def with_prompt_mode(arrays: Arrays, mode: str) -> dict[str, np.ndarray]:
+  """The batch with `prompt [B,T,V,H,W]` under prompt mode `mode` (other keys shared)."""
   out = dict(arrays)
-  ranges = np.array(arrays["depth_range"], np.float32, copy=True)
-  for b in range(ranges.shape[0]):
-    valid = np.asarray(arrays["view_valid"][b], bool)
-    ranges[b] = transforms.prompt_depth_range(np.asarray(arrays["prompt"][b])[valid],
-                                              tuple(data_config.depth_range.clamp),
-                                              tuple(data_config.depth_range.fixed))
-  out["depth_range"] = ranges
+  out["prompt"] = prompt_modes.apply_prompt_mode(np.asarray(arrays["prompt"]), mode, view_axis=2)
   return out
 
 
-def blind_reference(arrays: Arrays, data_config) -> dict[str, np.ndarray]:
-  """The batch with the reference view's prompt removed (`lidar.blind_views`, view 0) and the
-  depth range re-derived from the sources' prompts, as a blind camera would get it."""
+def recompute_depth_range(arrays: Arrays, data_config, rule: str | None = None
+                          ) -> dict[str, np.ndarray]:
+  """Re-derives `depth_range` from the batch's (changed) prompts with `rule`
+  (`eval_depth_range.RANGE_RULES`; default the data config's eval rule)."""
   out = dict(arrays)
-  out["prompt"] = lidar_lib.blind_views(np.asarray(arrays["prompt"]), 0, view_axis=2)
-  return recompute_depth_range(out, data_config)
+  out["depth_range"], _ = eval_depth_range.batch_depth_ranges(
+      arrays, rule or data_config.depth_range.eval, data_config)
+  return out
+
+
+@dataclasses.dataclass
+class SuitePromptMode:
+  """A suite's own prompt mode, applied on top of `eval.prompt_mode` (blind, noprompt).
+
+  Attributes:
+    mode: the prompt mode (PROMPT_MODES).
+    keep_range: keep the batch's depth range (noprompt: it still comes from the prompts);
+      otherwise it is re-derived with `rule` from the prompts that are left (blind).
+    data_config: the setting's data config (fixed range and clamp of the range rules).
+    rule: the depth-range rule (`eval.depth_range`).
+  """
+  mode: str
+  keep_range: bool
+  data_config: Any = None
+  rule: str = "prompt"
+
+  def apply(self, arrays: Arrays) -> tuple[dict[str, np.ndarray], list[str] | None]:
+    """(the changed batch, the range rule used per clip or None when the range was kept)."""
+    out = with_prompt_mode(arrays, self.mode)
+    if self.keep_range:
+      return out, None
+    out["depth_range"], used = eval_depth_range.batch_depth_ranges(out, self.rule,
+                                                                   self.data_config)
+    return out, used
+
+  def __call__(self, arrays: Arrays) -> dict[str, np.ndarray]:
+    return self.apply(arrays)[0]
+
+
+def blind_reference(arrays: Arrays, data_config, rule: str | None = None
+                    ) -> dict[str, np.ndarray]:
+  """The batch in prompt mode src_only (the reference view's prompt removed) with the depth
+  range re-derived from the sources' prompts, as a blind camera would get it."""
+  return SuitePromptMode("src_only", False, data_config,
+                         rule or data_config.depth_range.eval)(arrays)
 
 
 def no_prompts(arrays: Arrays) -> dict[str, np.ndarray]:
-  """The batch with every view's prompt removed; the depth range is left as it was."""
-  out = dict(arrays)
-  out["prompt"] = np.zeros_like(np.asarray(arrays["prompt"]))
-  return out
+  """The batch in prompt mode none (every prompt removed); the depth range is left as it was."""
+  return SuitePromptMode("none", True)(arrays)
 
 
 def _split_suite(name: str, ecfg) -> tuple[str, str]:
@@ -540,10 +652,10 @@ def _split_suite(name: str, ecfg) -> tuple[str, str]:
   if kind in SWEEP_SUITES + PROMPT_SUITES:
     base = base or ecfg.sweep_base
     if base not in BENCHMARK_SUITES:
-      raise ValueError(f"suite {name!r}: base {base!r} must be one of {BENCHMARK_SUITES}")
+      raise EvalConfigError(f"suite {name!r}: base {base!r} must be one of {BENCHMARK_SUITES}")
     return kind, base
   if base:
-    raise ValueError(f"suite {name!r}: only {SWEEP_SUITES + PROMPT_SUITES} take ':BASE'")
+    raise EvalConfigError(f"suite {name!r}: only {SWEEP_SUITES + PROMPT_SUITES} take ':BASE'")
   return kind, ""
 
 
@@ -557,9 +669,9 @@ def suite_settings(name: str, config: ml_collections.ConfigDict) -> list[Setting
   src = _base_source(base, config)
   if kind == "blind":
     data = _data_config(config, src)
-    return [Setting(name, "", data, lambda a, d=data: blind_reference(a, d))]
+    return [Setting(name, "", data, SuitePromptMode("src_only", False, data, ecfg.depth_range))]
   if kind == "noprompt":
-    return [Setting(name, "", _data_config(config, src), no_prompts)]
+    return [Setting(name, "", _data_config(config, src), SuitePromptMode("none", True))]
   settings = []
   if kind == "beams":
     for beams in ecfg.beams_sweep:
@@ -591,18 +703,26 @@ def suite_settings(name: str, config: ml_collections.ConfigDict) -> list[Setting
 
 
 class _TaeTracker:
-  """Streaming TAE over consecutive reference frames of each scene (one predictor).
+  """Streaming TAEs over consecutive reference frames of each scene (one predictor, one mode).
 
-  Consecutive means the same scene and frame id + stride. Each pair's TAE is
-  `metrics.temporal_alignment_error` of the two frames (the mean of both directions); a scene's
-  TAE is the mean over its pairs, i.e. VDA's sum / (2 (N - 1)) over the scene.
+  Consecutive means the same scene and frame id + stride (pairs may span two clips). Per pair:
+  * `metrics.temporal_alignment_error` of the two frames (VDA-style, the mean of both
+    directions); a scene's TAE is the mean over its pairs, i.e. VDA's sum / (2 (N - 1)) over
+    the scene, and scenes count equally;
+  * `metrics.release_tae_pair` without and with `tolerance` (the release's corrected TAE,
+    frame a's K, b_T_a = cam_T_world_b inv(cam_T_world_a)); as the release, these are averaged
+    over all pairs of the setting, pairs without a comparable pixel skipped.
+  K is scaled to the prediction's size when it differs from the batch's.
   """
 
-  def __init__(self, scene_poses: Mapping[str, np.ndarray], stride: int):
+  def __init__(self, scene_poses: Mapping[str, np.ndarray], stride: int,
+               tolerance: float = metrics_lib.RELEASE_TAE_TOLERANCE):
     self.scene_poses = scene_poses
     self.stride = stride
+    self.tolerance = float(tolerance)
     self.last = None
     self.pairs: dict[str, list[float]] = {}
+    self.release: list[tuple[str, float | None, float | None]] = []
 
   def add(self, scene: str, frame_id: int, depth: np.ndarray, K: np.ndarray):
     poses = self.scene_poses.get(scene)
@@ -614,11 +734,30 @@ class _TaeTracker:
       tae = metrics_lib.temporal_alignment_error(np.stack([last[2], depth]),
                                                  np.stack([last[3], K]), np.stack([last[4], pose]))
       self.pairs.setdefault(scene, []).append(tae)
+      b_T_a = pose @ np.linalg.inv(last[4])
+      plain = metrics_lib.release_tae_pair(last[2], depth, last[3], b_T_a)
+      tol = metrics_lib.release_tae_pair(last[2], depth, last[3], b_T_a, self.tolerance)
+      self.release.append((f"{scene}#{frame_id}", plain, tol))
     self.last = (scene, frame_id, depth, K, pose)
 
   def finish(self, acc: metrics_lib.MetricAccumulator):
     for scene, values in self.pairs.items():
       acc.add_tae(scene, float(np.mean(values)))
+    # One entry per pair: the accumulator's mean over entries is the release's mean over pairs.
+    for pair, plain, tol in self.release:
+      acc.add_tae(pair, None if plain is None else 100.0 * plain, key="tae_release")
+      acc.add_tae(pair, None if tol is None else 100.0 * tol, key="tae_release_tol")
+
+
+def _scale_K(K: np.ndarray, from_hw: tuple[int, int], to_hw: tuple[int, int]) -> np.ndarray:
+  """`[3,3]` intrinsics of an `from_hw` image rescaled to `to_hw` (pixel-centre convention)."""
+  if tuple(from_hw) == tuple(to_hw):
+    return K
+  out = np.array(K, np.float64, copy=True)
+  out[0] *= to_hw[1] / from_hw[1]
+  out[1] *= to_hw[0] / from_hw[0]
+  out[2] = (0.0, 0.0, 1.0)
+  return out
 
 
 def _scene_poses(data_config) -> dict[str, np.ndarray]:
@@ -627,13 +766,23 @@ def _scene_poses(data_config) -> dict[str, np.ndarray]:
           for e in entries for seq in e["sequences"]}
 
 
-def _summary_json(summary: Mapping[str, float]) -> dict[str, Any]:
+def _summary_json(summary: Mapping[str, Any]) -> dict[str, Any]:
   out: dict[str, Any] = {"MAE": summary["mae"], "AbsRel": summary["abs_rel"],
                          "tau": summary["tau"]}
+  if "mae_np" in summary:
+    out.update({"MAE_np": summary["mae_np"], "AbsRel_np": summary["abs_rel_np"],
+                "tau_np": summary["tau_np"]})
   if "tae" in summary:
-    out["TAE"] = summary["tae"]
+    out["TAE"] = summary["tae"]          # VDA-style; the key is kept for compatibility
+    out["TAE_vda"] = summary["tae"]
+  if "tae_release" in summary:
+    out["TAE_release"] = summary["tae_release"]
+    out["TAE_release_tol"] = summary.get("tae_release_tol")
+    out["TAE_release_pairs"] = int(summary.get("num_sequences_tae_release", 0))
   out["frames"] = int(summary["num_images"])
   out["frames_skipped"] = int(summary["num_images_skipped"])
+  if "num_images_np" in summary:
+    out["frames_np"] = int(summary["num_images_np"])
   out["sequences"] = int(summary.get("num_sequences", 0))
   for k in ("delta2", "delta3", "rmse", "sq_rel"):
     out[k] = summary[k]
@@ -694,12 +843,40 @@ def _picture(arrays: Arrays, b: int, t: int, preds: Mapping[str, np.ndarray],
                                                    f"{vis_range[0]:g}-{vis_range[1]:g}")]])
 
 
+def suite_key(suite: str, mode: str, prompt_mode: str) -> str:
+  """The results key of `suite` in `mode`: the suite itself under the default `both`, else
+  `suite[mode]` (every mode of `all` tagged, `both` included)."""
+  return suite if prompt_mode == "both" else f"{suite}[{mode}]"
+
+
+def prepare_batch(arrays: Arrays, mode: str, setting: Setting, rule: str
+                  ) -> tuple[dict[str, np.ndarray], list[str]]:
+  """The batch the predictors get in prompt `mode` (module docstring, steps 1-3) and the range
+  rule used per clip."""
+  out = with_prompt_mode(arrays, mode)
+  out["depth_range"], used = eval_depth_range.batch_depth_ranges(out, rule, setting.data_config)
+  post = setting.postprocess
+  if isinstance(post, SuitePromptMode):
+    out, post_used = post.apply(out)
+    used = post_used or used
+  elif post is not None:
+    out = post(dict(out))
+  return out, used
+
+
 def evaluate_setting(predictors: Mapping[str, Predictor], setting: Setting,
                      config: ml_collections.ConfigDict, out_dir: pathlib.Path,
                      csv_acc: metrics_lib.MetricAccumulator, progress: bool = True
-                     ) -> dict[str, dict[str, Any]]:
-  """Runs every predictor over one setting; returns `{predictor: metrics json}`."""
-  ecfg = config.eval
+                     ) -> dict[str, dict[str, dict[str, Any]]]:
+  """Runs every predictor over one setting in every prompt mode of `eval.prompt_mode`.
+
+  Returns:
+    `{mode: {predictor: metrics json}}`.
+  """
+  ecfg = check_eval_config(config)
+  modes = prompt_modes.eval_modes(ecfg.prompt_mode)
+  rule = ecfg.depth_range
+  np_radius = int(ecfg.np_radius)
   data_cfg = setting.data_config
   ds = pipeline.make_dataset(data_cfg, "eval", seed=int(ecfg.seed))
   num_batches = len(ds)
@@ -709,57 +886,78 @@ def evaluate_setting(predictors: Mapping[str, Predictor], setting: Setting,
   ds = ds[:num_batches]
   iterator = ds.to_iter_dataset(grain.ReadOptions(num_threads=int(ecfg.read_threads),
                                                   prefetch_buffer_size=2))
-  accs = {name: metrics_lib.MetricAccumulator() for name in predictors}
+  accs = {m: {name: metrics_lib.MetricAccumulator() for name in predictors} for m in modes}
   scene_poses = _scene_poses(data_cfg) if ecfg.tae and int(data_cfg.frames_per_clip) else {}
-  taes = {name: _TaeTracker(scene_poses, int(data_cfg.frame_stride)) for name in predictors}
+  taes = {m: {name: _TaeTracker(scene_poses, int(data_cfg.frame_stride),
+                                float(ecfg.tae_release_tolerance)) for name in predictors}
+          for m in modes}
   num_pics = int(ecfg.num_pictures)
   picture_batches = set(np.unique(np.round(np.linspace(0, num_batches - 1, num_pics)).astype(
       int)).tolist()) if num_pics > 0 and num_batches else set()
-  pic_dir = out_dir / "pictures" / _safe_name(setting.suite)
-  if setting.label:
-    pic_dir = pic_dir / _safe_name(setting.label)
   desc = setting.suite + (f" {setting.sweep_key}={setting.label}" if setting.label else "")
   for i, batch in enumerate(tqdm.tqdm(iterator, total=num_batches, desc=desc,
                                       disable=not progress, leave=False)):
-    arrays, meta = pipeline.split_batch(batch)
-    if setting.postprocess is not None:
-      arrays = setting.postprocess(dict(arrays))
-    batch_lib.validate_batch(arrays, require_depth=True)
-    gt = arrays["depth"]
+    batch_arrays, meta = pipeline.split_batch(batch)
+    gt = batch_arrays["depth"]
     b_size, t_size = gt.shape[:2]
     frame_ids = np.asarray(meta["frame_ids"])
-    rows = []
+    base_rows = []
     for b in range(b_size):
       for t in range(t_size):
-        rows.append({"suite": setting.suite, "setting": setting.label,
-                     "source": str(meta["source"][b]), "scene": str(meta["scene"][b]),
-                     "frame": int(frame_ids[b, t, 0]), "t": t, "clip": int(meta["clip"][b]),
-                     "condition": str(meta["condition"][b])})
-    preds, per_image = {}, {}
-    for name, predictor in predictors.items():
-      depth = _check_output(name, desc, predictor.predict(arrays), gt.shape)
-      m = metrics_lib.depth_metrics(depth, gt)
-      accs[name].add(m, rows)
-      csv_acc.add(m, [dict(r, predictor=name) for r in rows])
-      preds[name], per_image[name] = depth, m
-      if scene_poses:
-        for b in range(b_size):
-          for t in range(t_size):
-            taes[name].add(rows[b * t_size + t]["scene"], rows[b * t_size + t]["frame"],
-                           depth[b, t], np.asarray(arrays["K"][b, t, 0], np.float64))
-    if i in picture_batches:
-      fm = {name: {k: float(per_image[name][k][0, 0]) for k in ("abs_rel", "mae", "tau")}
-            for name in predictors}
-      title = f"{rows[0]['scene']} #{rows[0]['frame']}"
-      visualize.write_rgb(pic_dir / f"{_safe_name(rows[0]['scene'])}_{rows[0]['frame']:06d}.png",
-                          _picture(arrays, 0, 0, preds, fm, ecfg, title))
-  results = {}
-  for name in predictors:
-    taes[name].finish(accs[name])
-    summary = _summary_json(accs[name].summary())
-    if setting.sweep_key:
-      summary[setting.sweep_key] = setting.sweep_value
-    results[name] = summary
+        base_rows.append({"suite": setting.suite, "setting": setting.label,
+                          "source": str(meta["source"][b]), "scene": str(meta["scene"][b]),
+                          "frame": int(frame_ids[b, t, 0]), "t": t, "clip": int(meta["clip"][b]),
+                          "condition": str(meta["condition"][b])})
+    for mode in modes:
+      key = suite_key(setting.suite, mode, ecfg.prompt_mode)
+      mode_desc = desc + ("" if ecfg.prompt_mode == "both" else f" [{mode}]")
+      arrays, used = prepare_batch(batch_arrays, mode, setting, rule)
+      batch_lib.validate_batch(arrays, require_depth=True)
+      ranges = np.asarray(arrays["depth_range"], np.float64)
+      ref_prompt = np.asarray(arrays["prompt"][:, :, 0])
+      preds, per_image = {}, {}
+      for name, predictor in predictors.items():
+        depth = _check_output(name, mode_desc, predictor.predict(arrays), gt.shape)
+        m = metrics_lib.depth_metrics(depth, gt)
+        m.update(metrics_lib.depth_metrics_np(depth, gt, prompt=ref_prompt, radius=np_radius))
+        own_range = getattr(predictor, "uses_batch_range", True)
+        rows = [dict(r, predictor=name, prompt_mode=mode,
+                     d_min=float(ranges[j // t_size, 0]) if own_range else float("nan"),
+                     d_max=float(ranges[j // t_size, 1]) if own_range else float("nan"),
+                     range_rule=used[j // t_size] if own_range else "mvsanywhere")
+                for j, r in enumerate(base_rows)]
+        accs[mode][name].add(m, rows)
+        csv_acc.add(m, rows)
+        preds[name], per_image[name] = depth, m
+        if scene_poses:
+          for b in range(b_size):
+            for t in range(t_size):
+              K = _scale_K(np.asarray(arrays["K"][b, t, 0], np.float64), gt.shape[2:],
+                           depth.shape[2:])
+              taes[mode][name].add(base_rows[b * t_size + t]["scene"],
+                                   base_rows[b * t_size + t]["frame"], depth[b, t], K)
+      if i in picture_batches:
+        pic_dir = out_dir / "pictures" / _safe_name(key)
+        if setting.label:
+          pic_dir = pic_dir / _safe_name(setting.label)
+        fm = {name: {k: float(per_image[name][k][0, 0]) for k in ("abs_rel", "mae", "tau")}
+              for name in predictors}
+        first = base_rows[0]
+        title = f"{first['scene']} #{first['frame']}" + (
+            "" if ecfg.prompt_mode == "both" else f" [{mode}]")
+        visualize.write_rgb(pic_dir / f"{_safe_name(first['scene'])}_{first['frame']:06d}.png",
+                            _picture(arrays, 0, 0, preds, fm, ecfg, title))
+  results: dict[str, dict[str, dict[str, Any]]] = {}
+  for mode in modes:
+    results[mode] = {}
+    for name in predictors:
+      taes[mode][name].finish(accs[mode][name])
+      summary = _summary_json(accs[mode][name].summary())
+      summary["prompt_mode"] = mode
+      summary["depth_range"] = rule
+      if setting.sweep_key:
+        summary[setting.sweep_key] = setting.sweep_value
+      results[mode][name] = summary
   return results
 
 
@@ -785,15 +983,23 @@ def _fmt(value: Any, digits: int) -> str:
 
 def comparison_table(results: Mapping[str, Mapping[str, Mapping[str, Any]]],
                      sweep_keys: Mapping[str, str | None]) -> str:
-  """Markdown table: one row per (suite, setting, predictor)."""
-  lines = ["| suite | predictor | MAE (m) | AbsRel (%) | τ<1.25 (%) | TAE (%) | frames |",
-           "|---|---|---:|---:|---:|---:|---:|"]
+  """Markdown table: one row per (suite key, setting, predictor).
+
+  `_np` columns: away from the reference prompts; TAE VDA: `TAE` (VDA-style); TAE rel. / rel.
+  tol: the release's corrected TAE without / with its 0.25 tolerance.
+  """
+  lines = ["| suite | predictor | MAE (m) | AbsRel (%) | τ<1.25 (%) | MAE_np (m) | "
+           "AbsRel_np (%) | τ_np (%) | TAE VDA (%) | TAE rel. (%) | TAE rel. tol (%) | frames |",
+           "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|"]
   for suite, by_label in results.items():
     for label, by_pred in by_label.items():
       name = suite if not label else f"{suite} {sweep_keys[suite]}={label}"
       for pred, m in by_pred.items():
         lines.append(f"| {name} | {pred} | {_fmt(m['MAE'], 3)} | {_fmt(m['AbsRel'], 2)} | "
-                     f"{_fmt(m['tau'], 2)} | {_fmt(m.get('TAE'), 3)} | {m['frames']} |")
+                     f"{_fmt(m['tau'], 2)} | {_fmt(m.get('MAE_np'), 3)} | "
+                     f"{_fmt(m.get('AbsRel_np'), 2)} | {_fmt(m.get('tau_np'), 2)} | "
+                     f"{_fmt(m.get('TAE'), 3)} | {_fmt(m.get('TAE_release'), 3)} | "
+                     f"{_fmt(m.get('TAE_release_tol'), 3)} | {m['frames']} |")
   return "\n".join(lines)
 
 
@@ -804,7 +1010,8 @@ def run_evaluation(predictors: Mapping[str, Predictor], suites: Sequence[str],
 
   Args:
     predictors: name -> Predictor (names become the predictor keys and CSV values).
-    suites: suite names (`SUITES`, sweeps optionally as 'NAME:BASE').
+    suites: suite names (`SUITES`, sweeps optionally as 'NAME:BASE'); each runs in every mode
+      of `eval.prompt_mode`.
     config: the experiment config (`data`, optional `eval`, `model`); None for the defaults.
     out_dir: output folder (created); nothing is written elsewhere.
     progress: tqdm progress bars.
@@ -820,7 +1027,9 @@ def run_evaluation(predictors: Mapping[str, Predictor], suites: Sequence[str],
       raise TypeError(f"predictor {name!r}: expected a name and predict(arrays), found "
                       f"{type(p).__name__}")
   config = with_defaults(config)
-  suites = list(suites) or list(config.eval.suites)
+  ecfg = check_eval_config(config)
+  modes = prompt_modes.eval_modes(ecfg.prompt_mode)
+  suites = list(suites) or list(ecfg.suites)
   out = pathlib.Path(out_dir)
   out.mkdir(parents=True, exist_ok=True)
   all_settings = {suite: suite_settings(suite, config) for suite in suites}  # fail early
@@ -828,18 +1037,20 @@ def run_evaluation(predictors: Mapping[str, Predictor], suites: Sequence[str],
   results: dict[str, dict[str, dict[str, Any]]] = {}
   sweep_keys = {}
   for suite, settings in all_settings.items():
-    results[suite] = {}
-    sweep_keys[suite] = settings[0].sweep_key
-    for setting in settings:
-      results[suite][setting.label] = evaluate_setting(predictors, setting, config, out,
-                                                       csv_acc, progress)
-    if settings[0].sweep_key:
-      labels = [s.label for s in settings]
-      series = {p: [results[suite][lab][p]["AbsRel"] for lab in labels] for p in predictors}
-      x_title = "LiDAR beams" if settings[0].sweep_key == "beams" else "occlusion ratio (bottom-up)"
-      visualize.write_rgb(out / f"{_safe_name(suite)}.png", visualize.line_plot(
-          series, labels, title=f"AbsRel vs {settings[0].sweep_key} ({suite})", x_title=x_title,
-          y_title="AbsRel (%)"))
+    by_label = {setting.label: evaluate_setting(predictors, setting, config, out, csv_acc,
+                                                progress) for setting in settings}
+    for mode in modes:
+      key = suite_key(suite, mode, ecfg.prompt_mode)
+      results[key] = {label: by_mode[mode] for label, by_mode in by_label.items()}
+      sweep_keys[key] = settings[0].sweep_key
+      if settings[0].sweep_key:
+        labels = [s.label for s in settings]
+        series = {p: [results[key][lab][p]["AbsRel"] for lab in labels] for p in predictors}
+        x_title = ("LiDAR beams" if settings[0].sweep_key == "beams"
+                   else "occlusion ratio (bottom-up)")
+        visualize.write_rgb(out / f"{_safe_name(key)}.png", visualize.line_plot(
+            series, labels, title=f"AbsRel vs {settings[0].sweep_key} ({key})", x_title=x_title,
+            y_title="AbsRel (%)"))
   names = list(predictors)
   nested = _nest(results, {s: bool(k) for s, k in sweep_keys.items()}, names)
   (out / "metrics.json").write_text(json.dumps(nested, indent=1))
@@ -874,9 +1085,12 @@ def build_predictors(config: ml_collections.ConfigDict, workdirs: Sequence[str] 
   for w in workdirs:
     add(build_model_predictor(w, config, step))
   for b in baselines:
-    add(baselines_lib.make_baseline(b))
+    try:
+      add(baselines_lib.make_baseline(b))
+    except ValueError as e:
+      raise EvalConfigError(f"--{e}") from None
   if not predictors:
-    raise ValueError("nothing to evaluate: give --workdir and/or --baseline")
+    raise EvalConfigError("nothing to evaluate: give --workdir and/or --baseline")
   return predictors
 
 
@@ -885,15 +1099,18 @@ def main(config: ml_collections.ConfigDict | None, out: str, workdirs: Sequence[
          progress: bool = True) -> dict[str, Any]:
   """What `eval.py` runs: build the predictors, evaluate, write `out`."""
   config = with_defaults(config)
+  check_eval_config(config)  # bad switches fail before any checkpoint is loaded
   predictors = build_predictors(config, workdirs, baselines, step)
   return run_evaluation(predictors, suites or tuple(config.eval.suites), config, out,
                         progress=progress)
 
 
 __all__ = [
-    "BENCHMARK_SUITES", "DegradedLidarSequence", "ModelPredictor", "Predictor", "SUITES",
-    "SWEEP_SUITES", "Setting", "blind_reference", "no_prompts", "build_model_predictor", "build_predictors",
-    "comparison_table", "default_eval_config", "eval_config", "evaluate_setting",
-    "load_config_file", "load_variables", "main", "run_model_config", "make_eval_step", "recompute_depth_range",
-    "run_evaluation", "suite_settings", "with_defaults",
+    "BENCHMARK_SUITES", "DegradedLidarSequence", "EvalConfigError", "ModelPredictor", "Predictor",
+    "SUITES", "SWEEP_SUITES", "SYNTHETIC_GT_VIEWS", "Setting", "SuitePromptMode",
+    "blind_reference", "no_prompts", "build_model_predictor", "build_predictors",
+    "check_eval_config", "comparison_table", "default_eval_config", "eval_config",
+    "evaluate_setting", "load_config_file", "load_variables", "main", "run_model_config",
+    "make_eval_step", "prepare_batch", "recompute_depth_range", "run_evaluation", "suite_key",
+    "suite_settings", "with_defaults", "with_prompt_mode",
 ]

@@ -52,7 +52,9 @@ def test_sliding_windows():
 
 
 def test_predict_writes_png_npy_ply_matching_the_predictor(clip, tmp_path):
-  rec = Recorder(baselines.DensifyPredictor("nearest"))
+  # Reference prompt only: a function of the frame alone. The transferred source prompts also
+  # depend on the window's re-centred float32 poses (1-ulp differences between windows).
+  rec = Recorder(baselines.DensifyPredictor("nearest", transfer=False))
   out = tmp_path / "out"
   summary = predict.predict_clip(rec, clip, out, None, stride=1, combine="last", ply_stride=2,
                                  progress=False)
