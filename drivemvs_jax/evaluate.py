@@ -14,7 +14,7 @@ Each batch then goes through, per prompt mode of `eval.prompt_mode` (RELEASE.md 
      `cur_only` only the reference's, `src_only` only the sources', `none` none; `all` runs the
      four modes one after the other and reports one row per mode;
   2. the depth range of each clip, recomputed from the batch as the mode left it with the rule
-     `eval.depth_range` (`drivemvs_jax.eval_depth_range`: auto, prompt, heuristic, gt, fixed,
+     `eval.depth_range` (`drivemvs_jax.data.depth_ranges`: auto, prompt, heuristic, gt, fixed,
      mvsanywhere); frames.csv logs the range and the rule actually used per clip;
   3. the suite's own prompt change (`blind`: mode src_only on top, range re-derived;
      `noprompt`: mode none on top, range kept);
@@ -101,7 +101,7 @@ Config keys (`config.eval`, defaults in `default_eval_config`)
 suites, batch_size, max_frames (0 = all; rounded up to whole batches), num_pictures,
 prompt_mode ('both' | 'cur_only' | 'src_only' | 'none' | 'all'), depth_range ('auto':
 prompts when the clip has any, else the pose heuristic | 'prompt' | 'heuristic' | 'gt' | 'fixed'
-| 'mvsanywhere': the model's in-graph pose heuristic; `drivemvs_jax.eval_depth_range`),
+| 'mvsanywhere': the model's in-graph pose heuristic; `drivemvs_jax.data.depth_ranges`),
 np_radius (2 px), tae_release_tolerance (0.25), num_refinement_steps, output_keys, tae, seed,
 sweep_base, beams_sweep, occlusion_sweep, synthetic.{num_sequences, num_frames, render_hw,
 beams, gt ('dense' | 'lidar64')}, clips_dir, clips_beams, clips_prompt, clips_gt,
@@ -130,7 +130,7 @@ import numpy as np
 import tqdm
 
 from drivemvs_jax import batch as batch_lib
-from drivemvs_jax import eval_depth_range
+from drivemvs_jax.data import depth_ranges
 from drivemvs_jax import metrics as metrics_lib
 from drivemvs_jax import visualize
 from drivemvs_jax.data import config as data_config_lib
@@ -297,7 +297,7 @@ def default_eval_config() -> ml_collections.ConfigDict:
   c.max_frames = 0
   c.num_pictures = 4
   c.prompt_mode = "both"            # 'both' | 'cur_only' | 'src_only' | 'none' | 'all'
-  # 'auto' | 'prompt' | 'heuristic' | 'gt' | 'fixed' | 'mvsanywhere' (eval_depth_range);
+  # 'auto' | 'prompt' | 'heuristic' | 'gt' | 'fixed' | 'mvsanywhere' (data/depth_ranges.py);
   # with prompts present 'auto' is 'prompt'.
   c.depth_range = "auto"
   c.np_radius = metrics_lib.NEAR_PROMPT_RADIUS
@@ -372,7 +372,7 @@ def check_eval_config(config: ml_collections.ConfigDict | None) -> ml_collection
   except ValueError as e:
     raise EvalConfigError(f"{e} or all") from None
   try:
-    eval_depth_range.check_rule(ecfg.depth_range, "eval.depth_range")
+    depth_ranges.check_rule(ecfg.depth_range, "eval.depth_range")
   except ValueError as e:
     raise EvalConfigError(str(e)) from None
   if ecfg.synthetic.gt not in SYNTHETIC_GT_VIEWS:
@@ -598,9 +598,9 @@ def with_prompt_mode(arrays: Arrays, mode: str) -> dict[str, np.ndarray]:
 def recompute_depth_range(arrays: Arrays, data_config, rule: str | None = None
                           ) -> dict[str, np.ndarray]:
   """Re-derives `depth_range` from the batch's (changed) prompts with `rule`
-  (`eval_depth_range.RANGE_RULES`; default the data config's eval rule)."""
+  (`depth_ranges.RANGE_RULES`; default the data config's eval rule)."""
   out = dict(arrays)
-  out["depth_range"], _ = eval_depth_range.batch_depth_ranges(
+  out["depth_range"], _ = depth_ranges.batch_depth_ranges(
       arrays, rule or data_config.depth_range.eval, data_config)
   return out
 
@@ -626,7 +626,7 @@ class SuitePromptMode:
     out = with_prompt_mode(arrays, self.mode)
     if self.keep_range:
       return out, None
-    out["depth_range"], used = eval_depth_range.batch_depth_ranges(out, self.rule,
+    out["depth_range"], used = depth_ranges.batch_depth_ranges(out, self.rule,
                                                                    self.data_config)
     return out, used
 
@@ -854,7 +854,7 @@ def prepare_batch(arrays: Arrays, mode: str, setting: Setting, rule: str
   """The batch the predictors get in prompt `mode` (module docstring, steps 1-3) and the range
   rule used per clip."""
   out = with_prompt_mode(arrays, mode)
-  out["depth_range"], used = eval_depth_range.batch_depth_ranges(out, rule, setting.data_config)
+  out["depth_range"], used = depth_ranges.batch_depth_ranges(out, rule, setting.data_config)
   post = setting.postprocess
   if isinstance(post, SuitePromptMode):
     out, post_used = post.apply(out)

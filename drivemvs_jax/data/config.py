@@ -151,6 +151,10 @@ def default_data_config() -> ml_collections.ConfigDict:
   cfg.depth_range.eval = "prompt"       # 'prompt': (0.5 q02, 2 q98) of the prompts, clamped
   cfg.depth_range.clamp = (0.5, 250.0)
   cfg.depth_range.fixed = (0.5, 100.0)  # fallback when no GT / no prompt exists
+  # The 'prompt' rule for a clip left without prompts (mode `none`, no returns): 'fixed', or
+  # 'heuristic' = MVSAnywhere's pose heuristic with the release's guards, what evaluation's
+  # 'auto' rule uses then (`data/depth_ranges.py`).
+  cfg.depth_range.no_prompt = "fixed"
   return cfg
 
 

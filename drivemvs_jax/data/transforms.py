@@ -324,7 +324,7 @@ def _may_synthesize(frames: Sequence[Sequence[Frame]], source_cfg) -> bool:
 
 
 # Depth-range rule a sample used (`meta_range_rule`).
-RANGE_RULES = ("gt", "prompt", "fixed")
+RANGE_RULES = ("gt", "prompt", "fixed", "heuristic")
 
 
 def build_sample(frames: Sequence[Sequence[Frame]], view_valid: np.ndarray, data_cfg: Any,
@@ -476,6 +476,12 @@ def build_sample(frames: Sequence[Sequence[Frame]], view_valid: np.ndarray, data
   elif rule == "prompt":
     depth_range = prompt_depth_range(prompt_values, tuple(data_cfg.depth_range.clamp), fixed)
     used = "prompt" if np.any(prompt_values > 0) else "fixed"
+    if used == "fixed" and data_cfg.depth_range.get("no_prompt", "fixed") == "heuristic":
+      # What evaluation's 'auto' rule does with a clip without prompts (a static clip still
+      # ends at `fixed`).
+      from drivemvs_jax.data import depth_ranges  # pylint: disable=g-import-not-at-top
+      depth_range, used = depth_ranges.heuristic_clip_range(Ks, poses, view_valid, out_hw[1],
+                                                            fixed)
   elif rule == "fixed":
     depth_range = np.asarray(fixed, np.float32)
     used = "fixed"

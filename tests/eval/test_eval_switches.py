@@ -12,7 +12,8 @@ import pytest
 from safetensors.numpy import load_file
 
 import eval_fixtures as ef
-from drivemvs_jax import baselines, eval_depth_range, evaluate
+from drivemvs_jax import baselines, evaluate
+from drivemvs_jax.data import depth_ranges
 from drivemvs_jax.data import config as data_config_lib
 from drivemvs_jax.data import pipeline
 from drivemvs_jax.data import sources as sources_lib
@@ -97,13 +98,13 @@ def test_heuristic_and_auto_ranges_match_the_release_vectors(data_dir):
   data_cfg = data_config_lib.default_data_config()
   data_cfg.depth_range.fixed = (0.5, 150.0)
 
-  ranges, used = eval_depth_range.batch_depth_ranges(arrays, "heuristic", data_cfg)
+  ranges, used = depth_ranges.batch_depth_ranges(arrays, "heuristic", data_cfg)
   expected = np.stack([vec["outputs/heuristic/min_depth"][::t],
                        vec["outputs/heuristic/max_depth"][::t]], -1)
   np.testing.assert_allclose(ranges, expected, rtol=2e-5)
   assert used == ["heuristic", "heuristic", "fixed"]
   # Per frame, before the clip pooling (moving frames: the guards leave them unchanged).
-  d_min, d_max, static = eval_depth_range.heuristic_frame_ranges(
+  d_min, d_max, static = depth_ranges.heuristic_frame_ranges(
       arrays["K"].reshape(-1, n + 1, 3, 3), arrays["cam_T_world"].reshape(-1, n + 1, 4, 4),
       np.ones((clips * t, n + 1), bool), w, (0.5, 150.0))
   np.testing.assert_array_equal(static, [False] * 4 + [True] * 2)
@@ -112,7 +113,7 @@ def test_heuristic_and_auto_ranges_match_the_release_vectors(data_dir):
   np.testing.assert_allclose(d_max[:4], vec["intermediates/heuristic_max_per_frame"][:4],
                              rtol=2e-5)
 
-  ranges, used = eval_depth_range.batch_depth_ranges(arrays, "auto", data_cfg)
+  ranges, used = depth_ranges.batch_depth_ranges(arrays, "auto", data_cfg)
   assert used == ["prompt", "heuristic", "fixed"]
   np.testing.assert_allclose(ranges[1:, 0], vec["outputs/auto/min_depth"][2::t], rtol=2e-5)
   np.testing.assert_allclose(ranges[1:, 1], vec["outputs/auto/max_depth"][2::t], rtol=2e-5)
@@ -125,11 +126,11 @@ def test_each_range_rule_on_a_hand_built_batch():
   fixed = np.asarray(data_cfg.depth_range.fixed, np.float32)
   arrays = _hand_batch()
   # heuristic: d_min = min|t| f / W = 0.3 * 20 / 24, d_max = max|t| f / (0.01 W) = 0.6 * 20 / 0.24.
-  ranges, used = eval_depth_range.batch_depth_ranges(arrays, "heuristic", data_cfg)
+  ranges, used = depth_ranges.batch_depth_ranges(arrays, "heuristic", data_cfg)
   np.testing.assert_allclose(ranges, [[0.25, 50.0]] * 2, rtol=1e-6)
   assert used == ["heuristic"] * 2
   # gt: min and max of the valid GT (finite, > 0.5 m), no widening.
-  ranges, used = eval_depth_range.batch_depth_ranges(arrays, "gt", data_cfg)
+  ranges, used = depth_ranges.batch_depth_ranges(arrays, "gt", data_cfg)
   for b in range(2):
     gt = arrays["depth"][b].astype(np.float64)
     valid = np.isfinite(gt) & (gt > 0.5)
@@ -137,31 +138,31 @@ def test_each_range_rule_on_a_hand_built_batch():
   assert used == ["gt"] * 2
   # prompt / auto with prompts: (0.5 q02, 2 q98) of every valid view's prompts, clamped.
   for rule in ("prompt", "auto", "mvsanywhere"):
-    ranges, used = eval_depth_range.batch_depth_ranges(arrays, rule, data_cfg)
+    ranges, used = depth_ranges.batch_depth_ranges(arrays, rule, data_cfg)
     for b in range(2):
       vals = arrays["prompt"][b][arrays["prompt"][b] > 0].astype(np.float64)
       q02, q98 = np.quantile(vals, [0.02, 0.98])
       np.testing.assert_allclose(ranges[b], np.clip([0.5 * q02, 2 * q98], 0.5, 250.0),
                                  rtol=1e-6)
     assert used == ["prompt"] * 2
-  ranges, used = eval_depth_range.batch_depth_ranges(arrays, "fixed", data_cfg)
+  ranges, used = depth_ranges.batch_depth_ranges(arrays, "fixed", data_cfg)
   np.testing.assert_array_equal(ranges, [fixed] * 2)
   assert used == ["fixed"] * 2
   # Without prompts: prompt -> fixed; auto -> the heuristic, or fixed for a static clip.
   empty = dict(arrays, prompt=np.zeros_like(arrays["prompt"]))
-  assert eval_depth_range.batch_depth_ranges(empty, "prompt", data_cfg)[1] == ["fixed"] * 2
-  ranges, used = eval_depth_range.batch_depth_ranges(empty, "auto", data_cfg)
+  assert depth_ranges.batch_depth_ranges(empty, "prompt", data_cfg)[1] == ["fixed"] * 2
+  ranges, used = depth_ranges.batch_depth_ranges(empty, "auto", data_cfg)
   np.testing.assert_allclose(ranges, [[0.25, 50.0]] * 2, rtol=1e-6)
   assert used == ["heuristic"] * 2
   static = dict(_hand_batch(moving=False), prompt=np.zeros_like(arrays["prompt"]))
-  ranges, used = eval_depth_range.batch_depth_ranges(static, "auto", data_cfg)
+  ranges, used = depth_ranges.batch_depth_ranges(static, "auto", data_cfg)
   np.testing.assert_array_equal(ranges, [fixed] * 2)
   assert used == ["fixed"] * 2
   # The near plane is bounded by d_max / 1000: a source 1 mm away, another 2 m away.
   near = _hand_batch()
   near["cam_T_world"][:, :, 1, 0, 3] = 0.001
   near["cam_T_world"][:, :, 2, 0, 3] = 2.0
-  ranges, _ = eval_depth_range.batch_depth_ranges(near, "heuristic", data_cfg)
+  ranges, _ = depth_ranges.batch_depth_ranges(near, "heuristic", data_cfg)
   d_max = 2.0 * 20 / 0.24
   np.testing.assert_allclose(ranges, [[d_max / 1000, d_max]] * 2, rtol=1e-5)
 
@@ -183,7 +184,7 @@ def test_each_prompt_mode_zeroes_the_right_views_then_rederives_the_range():
         np.testing.assert_array_equal(out["prompt"][:, :, v], arrays["prompt"][:, :, v])
       else:
         assert not np.any(out["prompt"][:, :, v]), (mode, v)
-    expected, expected_used = eval_depth_range.batch_depth_ranges(out, "auto", data_cfg)
+    expected, expected_used = depth_ranges.batch_depth_ranges(out, "auto", data_cfg)
     np.testing.assert_array_equal(out["depth_range"], expected)
     assert used == expected_used == (["heuristic"] * 2 if mode == "none" else ["prompt"] * 2)
     np.testing.assert_array_equal(out["images"], arrays["images"])
@@ -377,3 +378,25 @@ def test_eval_py_prints_a_bad_value_without_a_traceback(tmp_path):
   last = proc.stderr.strip().splitlines()[-1]
   assert last.startswith("eval.py: error: eval.depth_range='lidar': expected one of auto")
   assert not (tmp_path / "o" / "metrics.json").exists()
+
+
+def test_host_heuristic_equals_the_models_jnp_heuristic():
+  """data/depth_ranges' numpy heuristic (used in data workers) is models/depth_range's."""
+  from drivemvs_jax.models import depth_range as model_depth_range  # pylint: disable=g-import-not-at-top
+  rng = np.random.default_rng(7)
+  print("seed 7")
+  f, v, w = 5, 4, 160
+  K = np.tile(np.array([[100.0, 0, 80], [0, 100.0, 64], [0, 0, 1]], np.float32), (f, v, 1, 1))
+  K[:, :, 0, 0] += rng.uniform(-5, 5, (f, v)).astype(np.float32)
+  poses = np.tile(np.eye(4), (f, v, 1, 1))
+  poses[:, 1:, :3, 3] = rng.normal(0, 0.5, (f, v - 1, 3))
+  valid = rng.random((f, v)) > 0.2
+  valid[:, :2] = True
+  d_min, d_max, static = depth_ranges.heuristic_frame_ranges(K, poses, valid, w, (0.5, 100.0))
+  assert not static.any()
+  src_T_ref = (poses[:, 1:] @ np.linalg.inv(poses[:, :1])).astype(np.float32)
+  ref_min, ref_max = model_depth_range.heuristic_depth_range(src_T_ref, K[:, 1, 0, 0], w,
+                                                             valid[:, 1:])
+  ref_min = np.maximum(np.asarray(ref_min), np.asarray(ref_max) / 1000)
+  np.testing.assert_allclose(d_min, ref_min, rtol=1e-6)
+  np.testing.assert_allclose(d_max, np.asarray(ref_max), rtol=1e-6)

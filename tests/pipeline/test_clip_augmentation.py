@@ -293,3 +293,23 @@ def test_everything_on_is_deterministic_per_seed(seqs):
   for key in a:
     np.testing.assert_array_equal(a[key], b[key])
   assert not np.array_equal(a["images"], c["images"])
+
+
+def test_prompt_rule_without_prompts_takes_the_pose_heuristic(seqs):
+  """`depth_range.no_prompt='heuristic'`: a clip whose mode removes every prompt gets the
+  heuristic range evaluation's 'auto' rule gives it (not the fixed fallback)."""
+  from drivemvs_jax.data import depth_ranges  # pylint: disable=g-import-not-at-top
+  cfg = _cfg(prompt_modes=dict(none=1.0))
+  cfg.depth_range.train = "prompt"
+  cfg.depth_range.no_prompt = "heuristic"
+  sample = _sample(seqs["moving"], cfg, 3)
+  assert not np.any(sample["prompt"] > 0)
+  expected, rule = depth_ranges.heuristic_clip_range(
+      sample["K"], sample["cam_T_world"], sample["view_valid"], sample["images"].shape[-2],
+      tuple(cfg.depth_range.fixed))
+  assert rule == "heuristic"
+  np.testing.assert_allclose(sample["depth_range"], expected, rtol=1e-5)
+  assert transforms.RANGE_RULES[int(sample["meta_range_rule"])] == "heuristic"
+  cfg.depth_range.no_prompt = "fixed"
+  np.testing.assert_array_equal(_sample(seqs["moving"], cfg, 3)["depth_range"],
+                                cfg.depth_range.fixed)

@@ -68,15 +68,19 @@ def heuristic_frame_ranges(K: np.ndarray, cam_T_world: np.ndarray, view_valid: n
   Returns:
     (d_min [F], d_max [F], static [F] bool), float32 as the release.
   """
-  # Imported here: the models package pulls in flax, which the host-only rules do not need.
-  from drivemvs_jax.models import depth_range as ranges  # pylint: disable=g-import-not-at-top
   cam_T_world = np.asarray(cam_T_world, np.float64)
-  src_T_ref = cam_T_world[:, 1:] @ np.linalg.inv(cam_T_world[:, :1])
-  d_min, d_max = ranges.heuristic_depth_range(
-      src_T_ref.astype(np.float32), np.asarray(K, np.float32)[:, 1, 0, 0], int(image_width),
-      np.asarray(view_valid, bool)[:, 1:])
-  d_min = np.asarray(d_min, np.float32)
-  d_max = np.asarray(d_max, np.float32)
+  src_T_ref = (cam_T_world[:, 1:] @ np.linalg.inv(cam_T_world[:, :1])).astype(np.float32)
+  # numpy twin of `models.depth_range.heuristic_depth_range` (the data pipeline must not
+  # dispatch jax ops from its workers; tested equal): d_min = min_j |t_j| f / W,
+  # d_max = max_j |t_j| f / (0.01 W), f the first source's focal length.
+  dist = np.linalg.norm(src_T_ref[..., :3, 3], axis=-1)  # [F, N]
+  src_valid = np.asarray(view_valid, bool)[:, 1:]
+  lo = np.min(np.where(src_valid, dist, np.inf), axis=1)
+  hi = np.max(np.where(src_valid, dist, -np.inf), axis=1)
+  src_fx = np.asarray(K, np.float32)[:, 1, 0, 0]
+  with np.errstate(invalid="ignore", over="ignore"):
+    d_min = (lo * src_fx / np.float32(image_width)).astype(np.float32)
+    d_max = (hi * src_fx / np.float32(0.01 * image_width)).astype(np.float32)
   with np.errstate(invalid="ignore"):
     static = ~np.isfinite(d_max) | (d_max <= STATIC_MAX_DEPTH) | (d_max <= d_min * STATIC_MIN_RATIO)
     d_min = np.maximum(d_min, d_max / np.float32(NEAR_PLANE_DIVISOR))
