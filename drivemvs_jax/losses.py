@@ -393,6 +393,9 @@ def default_loss_config() -> ml_collections.ConfigDict:
   cfg.grad_weight = 1.0
   cfg.normals_weight = 1.0
   cfg.depth_scale_weighting = "mvsa"  # "mvsa": 1/2^i; "paper": 1/s^2
+  # With a prompt refiner: log-L1 (scale-0 rule, same trimmed mask) on the pre-refiner s0
+  # `prelim_log_depth`, relative to the depth term (the release supervises it with weight 1).
+  cfg.prelim_weight = 1.0
   cfg.density_trim = True  # MVSAnywhere's sparse-GT trimming
   cfg.grad_num_scales = 4
   cfg.temporal_variant = "default"  # "default" (VDA code) or "paper"
@@ -418,12 +421,14 @@ def _to_temporal_space(depth: jax.Array, valid: jax.Array, space: str) -> jax.Ar
 def total_loss(outputs: Mapping[str, Any], batch: Mapping[str, Any],
                cfg: ml_collections.ConfigDict | None = None
                ) -> tuple[jax.Array, dict[str, jax.Array]]:
-  """`alpha (depth + grad + normals) + beta temporal + sky_weight sky`, with every term logged.
+  """`alpha (depth + grad + normals) + beta temporal + sky_weight sky` (+ `alpha depth_weight
+  prelim_weight prelim` with a prompt refiner), with every term logged.
 
   Args:
     outputs: model outputs: `depth` `[B, T, H', W']` metres (finest), `log_depth_scales` (list
       finest first of `[B, T, h, w]`; if absent, `depth_scales` in metres is used through its
-      log), optional `sky_logits` (list finest first).
+      log), optional `sky_logits` (list finest first), optional `prelim_log_depth`
+      `[B, T, h, w]` (the pre-refiner s0 of a model with a prompt refiner).
     batch: `depth` `[B, T, H, W]` GT metres (0 = invalid), `K` `[B, T, V, 3, 3]` (view 0 is used;
       if `images` `[B, T, V, H_i, W_i, 3]` is present and H_i x W_i differs from the GT size, K is
       rescaled to the GT size), optional `depth_mask` `[B, T, H, W]` bool (default: depth > 0),
@@ -432,7 +437,8 @@ def total_loss(outputs: Mapping[str, Any], batch: Mapping[str, Any],
 
   Returns:
     (loss, terms) with terms `loss`, `depth`, `depth_s{i}`, `grad`, `normals`, `temporal`, `sky`,
-    `valid_px` (number of valid GT pixels), all float32 scalars.
+    `prelim` (0 without `prelim_log_depth`), `valid_px` (number of valid GT pixels), all
+    float32 scalars.
   """
   cfg = default_loss_config() if cfg is None else cfg
   for key in ("depth", "K"):
@@ -477,6 +483,13 @@ def total_loss(outputs: Mapping[str, Any], batch: Mapping[str, Any],
       _to_temporal_space(pred, jnp.ones_like(valid), cfg.temporal_space),
       _to_temporal_space(gt, valid, cfg.temporal_space), valid,
       variant=cfg.temporal_variant, threshold=cfg.temporal_threshold)
+  prelim_term = jnp.zeros((), jnp.float32)
+  prelim_weight = cfg.get("prelim_weight", 1.0) if "prelim_log_depth" in outputs else 0.0
+  if "prelim_log_depth" in outputs:
+    # As the release: the s0 rule on the pre-refiner prediction, with the trimmed mask decided
+    # on the refined s0 (the first entry; XLA shares that work with `depth_term`).
+    _, (_, prelim_term) = multiscale_log_l1(
+        [log_scales[0], outputs["prelim_log_depth"]], gt, valid, trim=cfg.density_trim)
   sky_term = jnp.zeros((), jnp.float32)
   if "sky_logits" in outputs and outputs["sky_logits"] and "sky" in batch:
     sky_term, _ = sky_loss(outputs["sky_logits"], batch["sky"], batch.get("sky_valid"))
@@ -487,7 +500,8 @@ def total_loss(outputs: Mapping[str, Any], batch: Mapping[str, Any],
   weighted = [(cfg.alpha * cfg.depth_weight, depth_term),
               (cfg.alpha * cfg.grad_weight, grad_term),
               (cfg.alpha * cfg.normals_weight, normals_term),
-              (cfg.beta, temporal_term), (cfg.sky_weight, sky_term)]
+              (cfg.beta, temporal_term), (cfg.sky_weight, sky_term),
+              (cfg.alpha * cfg.depth_weight * prelim_weight, prelim_term)]
   loss = jnp.asarray(sum(weight * term for weight, term in weighted if weight != 0),
                      jnp.float32)
   terms = {
@@ -497,6 +511,7 @@ def total_loss(outputs: Mapping[str, Any], batch: Mapping[str, Any],
       "normals": normals_term,
       "temporal": temporal_term,
       "sky": sky_term,
+      "prelim": prelim_term,
       "valid_px": jnp.sum(valid.astype(jnp.float32)),
   }
   for i, value in enumerate(per_scale):

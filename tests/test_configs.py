@@ -59,7 +59,10 @@ def test_mvsanywhere_tiny_is_tiny_without_the_drivemvs_branches():
   assert differs == {("cost_volume", "pacv"), ("combiner", "mono_refine"),
                      ("combiner", "metric"), ("prompt_encoder", "enabled"),
                      ("decoder", "temporal"), ("decoder", "motion"),
-                     ("modality_dropout", "metric"), ("modality_dropout", "mono")}
+                     ("prompt_refiner", "enabled"), ("modality_dropout", "mono")}
+  scalars = {k for k in tiny["model"] if not isinstance(tiny["model"][k], dict)
+             and tiny["model"][k] != mvsa["model"][k]}
+  assert scalars == {"transfer_source_prompts"}
   assert mvsa["model"]["modality_dropout"] == {"metric": 0.0, "mono": 0.0}
 
 
@@ -90,3 +93,29 @@ def test_full_config_names_the_missing_dataset_folder(tmp_path):
   assert c.data.sources.tartanair.root == f"{tmp_path}/elsewhere/tartanair"
   with pytest.raises(data.sources.DataError, match=str(tmp_path / "elsewhere")):
     data.make_iterator(c.data, "train", seed=0)
+
+
+def test_model_config_written_before_the_prompt_pathways_builds_the_old_model():
+  """A run's config.json from before source-prompt transfer and the prompt refiner (no such
+  keys) builds the model it was trained with: no refiner params, 4-input prompt encoder and
+  PACV (eval.py / predict read the model config from config.json)."""
+  import json  # pylint: disable=g-import-not-at-top
+  import jax  # pylint: disable=g-import-not-at-top
+  import ml_collections  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.models import drivemvs, variants  # pylint: disable=g-import-not-at-top
+  old = json.loads(variants.model_config("test").to_json())
+  del old["transfer_source_prompts"], old["prompt_refiner"]
+  model = drivemvs.build_model(ml_collections.ConfigDict(old))
+  new_cfg = variants.model_config("test")
+  new_cfg.transfer_source_prompts = True
+  new_cfg.prompt_refiner.enabled = True
+  batch = drivemvs.example_batch(old, image_hw=(64, 64))
+  import flax.linen as nn  # pylint: disable=g-import-not-at-top
+  shapes = lambda m: nn.unbox(jax.eval_shape(lambda: drivemvs.init_variables(
+      m, batch, jax.random.PRNGKey(0)))["params"])
+  old_params, new_params = shapes(model), shapes(drivemvs.build_model(new_cfg))
+  assert "prompt_refiner" not in old_params and "prompt_refiner" in new_params
+  assert old_params["prompt_encoder"]["stage0"]["conv0"]["kernel"].shape[-2] == 4
+  assert new_params["prompt_encoder"]["stage0"]["conv0"]["kernel"].shape[-2] == 6
+  assert old_params["cost_volume"]["abs_fc0"]["kernel"].shape[0] == 4
+  assert new_params["cost_volume"]["abs_fc0"]["kernel"].shape[0] == 6

@@ -441,3 +441,44 @@ def test_total_loss_rejects_bad_batch():
     losses.total_loss(outputs, {"depth": batch["depth"]})
   with pytest.raises(ValueError, match=r"batch\['K'\]"):
     losses.total_loss(outputs, {"depth": batch["depth"], "K": batch["K"][:, :, 0]})
+
+
+def test_prelim_term_supervises_the_pre_refiner_s0_on_the_s0_trimmed_mask():
+  """`prelim_log_depth` (a prompt refiner's pre-refiner s0): log-L1 on the mask trimmed by the
+  refined s0's errors (the release's mask_b_top20), weighted prelim_weight relative to the
+  depth term; absent, the loss is unchanged (and the term logs 0)."""
+  cfg = losses.default_loss_config()
+  cfg.prelim_weight = 0.37
+  fn = jax.jit(jax.value_and_grad(lambda o, b: losses.total_loss(o, b, cfg), has_aux=True))
+  batch = make_batch(seed=15, invalid=0.6)  # sparse GT: the top-20 % trimming applies
+  rng = np.random.default_rng(16)
+  gt = np.asarray(batch["depth"], np.float64)
+  refined = gt * rng.uniform(0.7, 1.3, gt.shape) + (gt == 0)
+  prelim = np.log(gt * rng.uniform(0.5, 1.5, gt.shape) + (gt == 0))
+  outputs = make_outputs(jnp.asarray(refined, jnp.float32))
+  (loss_without, terms_without), _ = fn(outputs, batch)
+  assert float(terms_without["prelim"]) == 0.0
+  outputs["prelim_log_depth"] = jnp.asarray(prelim, jnp.float32)
+  (loss, terms), grads = fn(outputs, batch)
+
+  valid = gt > 0
+  log_gt = np.log(np.where(valid, gt, 1.0))
+  err_s0 = np.abs(log_gt - np.log(refined))
+  selected = np.zeros_like(valid)
+  for i in np.ndindex(gt.shape[:2]):
+    cut = np.quantile(err_s0[i][valid[i]], 0.8)  # every image is sparse here
+    selected[i] = valid[i] & (err_s0[i] < cut)
+  expected = np.abs(log_gt - prelim)[selected].mean()
+  # Measured relative error 1e-7 (float32 sums).
+  np.testing.assert_allclose(float(terms["prelim"]), expected, rtol=1e-5)
+  # Trimming by the prelim's own errors would give another value: the mask is the s0's.
+  err_prelim = np.abs(log_gt - prelim)
+  own = np.zeros_like(valid)
+  for i in np.ndindex(gt.shape[:2]):
+    own[i] = valid[i] & (err_prelim[i] < np.quantile(err_prelim[i][valid[i]], 0.8))
+  assert abs(err_prelim[own].mean() - expected) > 1e-2
+  np.testing.assert_allclose(float(loss), float(loss_without) + 0.37 * expected, rtol=1e-5)
+  # d loss / d prelim = 0.37 sign(prelim - log gt) / |selected| on the selected pixels, else 0.
+  want = np.where(selected, 0.37 * np.sign(prelim - log_gt) / selected.sum(), 0.0)
+  np.testing.assert_allclose(np.asarray(grads["prelim_log_depth"]), want, rtol=1e-5,
+                             atol=1e-9)

@@ -30,6 +30,11 @@ matching resolution by `min_pool_prompts`) add an absolute branch:
 * each is -1 where the prompt is invalid, the projection falls outside the image or behind
   the camera (`absolute_log_cost`, the only place the sentinel is made);
 * `h_abs = LReLU(A1 LReLU(A0 [a_r, a_j, valid_r, valid_j]))` (4 -> 16 -> 16);
+* with `transfer=True` two more inputs per source j: a_t = |log d_k - log T_j(p)|, T_j the
+  prompt transferred from source j into the reference view (`geometry.prompt_transfer`,
+  min-pooled like the prompts), -1 where T_j(p) is invalid, and its validity:
+  `A0 [a_r, a_j, valid_r, valid_j, a_t, valid_t]` (6 -> 16). This gives the reference frame
+  metric cues without a reference prompt (`src_only`);
 * `[s, w] = W2 h_rel + A2 h_abs`, i.e. the 48 -> 2 Linear on [h_rel; h_abs] stored as two
   blocks: `fusion_rel` (32 -> 2, with the bias; loads MVSAnywhere's `mlp.net.4`) and
   `fusion_abs` (16 -> 2, no bias, zero-initialised). At initialisation the PACV therefore
@@ -220,6 +225,8 @@ class CostVolume(nn.Module):
     rel_hidden: widths of h_rel's layers (MVSAnywhere: 32, 32).
     abs_hidden: widths of h_abs's layers (4 -> 16 -> 16).
     remat: rematerialise each plane's computation in training.
+    transfer: with pacv, the absolute branch also takes the transferred source prompts
+      (`transferred_prompts`); abs_fc0 then has 6 inputs instead of 4.
 
   Params: `rel_fc0` (46 -> 32), `rel_fc1` (32 -> 32), `fusion_rel` (32 -> 2, bias) and, with
   pacv, `abs_fc0` (4 -> 16), `abs_fc1` (16 -> 16), `fusion_abs` (16 -> 2, no bias, zeros).
@@ -230,12 +237,14 @@ class CostVolume(nn.Module):
   rel_hidden: Sequence[int] = (32, 32)
   abs_hidden: Sequence[int] = (16, 16)
   remat: bool = True
+  transfer: bool = False
 
   @nn.compact
   def __call__(self, ref_feat: Array, src_feats: Array, ref_invK: Array, src_K: Array,
                src_T_ref: Array, ref_T_src: Array, view_valid: Array, min_depth: Array,
                max_depth: Array, prompts: Array | None = None, train: bool = False,
-               return_metadata: bool = False) -> tuple[Array, dict[str, Any]]:
+               return_metadata: bool = False, transferred_prompts: Array | None = None
+               ) -> tuple[Array, dict[str, Any]]:
     """Cost volume.
 
     Args:
@@ -250,6 +259,9 @@ class CostVolume(nn.Module):
       min_depth, max_depth: [B] depth range (metres).
       prompts: [B, 1 + N, h, w] float32 min-pooled prompts (view 0 reference), 0 = invalid.
         Required when `pacv`, ignored otherwise.
+      transferred_prompts: [B, N, h, w] float32 reference-view depth transferred from each
+        source view, min-pooled to the matching resolution, 0 = invalid. Required when
+        `pacv` and `transfer`, ignored otherwise.
       train: rematerialise per plane (if `remat`).
       return_metadata: also return the full per-plane MLP inputs/outputs (parity and
         debugging only: this materialises [B, N, D, h, w, 46]).
@@ -261,11 +273,12 @@ class CostVolume(nn.Module):
         some valid view projects strictly inside (2, w-2) x (2, h-2));
         `pose_distance_raw` {combined, r_measure, t_measure} [B, N]; and with
         `return_metadata`: `mlp_input` [B, N, D, h, w, 46], `mlp_output` [B, N, D, h, w, 2]
-        and, with pacv, `abs_input` [B, N, D, h, w, 4] = (a_r, a_j, valid_r, valid_j).
+        and, with pacv, `abs_input` [B, N, D, h, w, 4] = (a_r, a_j, valid_r, valid_j)
+        ([..., 6] with `transfer`: + (a_t, valid_t)).
     """
     b, h, w, c = ref_feat.shape
     self._check_inputs(ref_feat, src_feats, ref_invK, src_K, src_T_ref, ref_T_src, view_valid,
-                       min_depth, max_depth, prompts)
+                       min_depth, max_depth, prompts, transferred_prompts)
     n = src_feats.shape[1]
     f32 = jnp.float32
     ref_feat = ref_feat.astype(f32)
@@ -284,7 +297,7 @@ class CostVolume(nn.Module):
     fusion_rel = _DenseParams(in_dim, 2, name="fusion_rel")()
     if self.pacv:
       absp = []
-      in_abs = 4
+      in_abs = 6 if self.transfer else 4
       for i, width in enumerate(self.abs_hidden):
         absp.append(_DenseParams(in_abs, width, name=f"abs_fc{i}")())
         in_abs = width
@@ -307,6 +320,9 @@ class CostVolume(nn.Module):
       ref_prompt = prompts[:, 0]  # [B, h, w]
       ref_prompt_valid = ref_prompt > 0
       src_prompts = prompts[:, 1:, ..., None]  # [B, N, h, w, 1]
+      if self.transfer:
+        transferred_prompts = transferred_prompts.astype(f32)  # [B, N, h, w]
+        transferred_valid = transferred_prompts > 0
 
     def project_plane(depth: Array) -> tuple[Array, Array, Array]:
       """depth [B] -> points [B, 1, h, w, 3], uv [B, N, h, w, 2], z [B, N, h, w]."""
@@ -351,6 +367,12 @@ class CostVolume(nn.Module):
             jnp.broadcast_to(a_r[:, None], (b, n, h, w)), a_j,
             jnp.broadcast_to(ref_prompt_valid[:, None], (b, n, h, w)).astype(f32),
             src_valid.astype(f32)], axis=-1)
+        if self.transfer:
+          # The transferred prompt is a depth in the reference camera, like the plane's.
+          a_t = absolute_log_cost(depth[:, None, None, None], transferred_prompts,
+                                  transferred_valid)
+          abs_in = jnp.concatenate(
+              [abs_in, a_t[..., None], transferred_valid[..., None].astype(f32)], axis=-1)
         h_abs = abs_in
         for p in absp:
           h_abs = _lrelu(_dense(h_abs, p))
@@ -393,7 +415,8 @@ class CostVolume(nn.Module):
     return cost, aux
 
   def _check_inputs(self, ref_feat, src_feats, ref_invK, src_K, src_T_ref, ref_T_src,
-                    view_valid, min_depth, max_depth, prompts) -> None:
+                    view_valid, min_depth, max_depth, prompts, transferred_prompts=None
+                    ) -> None:
     """Raises ValueError naming the argument and the expected shape."""
     if ref_feat.ndim != 4:
       raise ValueError(f"CostVolume: ref_feat must be [B, h, w, C], found {ref_feat.shape}.")
@@ -418,6 +441,11 @@ class CostVolume(nn.Module):
       if tuple(prompts.shape) != (b, 1 + n, h, w):
         raise ValueError(f"CostVolume: prompts must be [B, 1 + N, h, w] = {(b, 1 + n, h, w)} "
                          f"(min-pooled to the matching resolution), found {prompts.shape}.")
+      if self.transfer and (transferred_prompts is None
+                            or tuple(transferred_prompts.shape) != (b, n, h, w)):
+        raise ValueError(f"CostVolume(transfer=True): transferred_prompts must be [B, N, h, w] "
+                         f"= {(b, n, h, w)} (min-pooled to the matching resolution), found "
+                         f"{None if transferred_prompts is None else transferred_prompts.shape}.")
     if self.num_planes < 2:
       raise ValueError(f"CostVolume: num_planes must be >= 2, found {self.num_planes}.")
 

@@ -16,7 +16,7 @@ for any T. The `mvsanywhere` variant switches the new branches off entirely.
 
 Top-level parameter names (used by the optimiser groups and the converters):
 `matching_encoder`, `cost_volume`, `mono_encoder`, `patch_embed`, `combiner`,
-`prompt_encoder`, `decoder`.
+`prompt_encoder`, `decoder`, `prompt_refiner` (with `model.prompt_refiner.enabled`).
 """
 
 from __future__ import annotations
@@ -31,11 +31,12 @@ import ml_collections
 import numpy as np
 
 from drivemvs_jax import batch as batch_lib
-from drivemvs_jax.geometry import cameras, depth_bins
+from drivemvs_jax.geometry import cameras, depth_bins, prompt_transfer
 from drivemvs_jax.models import combiner as combiner_lib
 from drivemvs_jax.models import cost_volume as cost_volume_lib
 from drivemvs_jax.models import cv_encoder, depth_range, dpt, layers, matching_encoder
 from drivemvs_jax.models import prompt_encoder as prompt_encoder_lib
+from drivemvs_jax.models import prompt_refiner as prompt_refiner_lib
 from drivemvs_jax.models import temporal, variants, vit
 
 Array = Any
@@ -81,7 +82,8 @@ class DriveMVS(nn.Module):
                                         remat="mono" in remat)
     self.cost_volume = cost_volume_lib.CostVolume(
         cfg.num_planes, cfg.cost_volume.pacv, cfg.cost_volume.plane_chunk,
-        abs_hidden=tuple(cfg.cost_volume.abs_hidden), remat=cfg.cost_volume.remat)
+        abs_hidden=tuple(cfg.cost_volume.abs_hidden), remat=cfg.cost_volume.remat,
+        transfer=cfg.get("transfer_source_prompts", False))
     self.patch_embed = cv_encoder.CostVolumePatchEmbed(
         ccfg.embed_dim, tuple(cfg.patch_embed.num_ch_outs), tuple(cfg.patch_embed.num_ch_proj),
         dtype=dtype)
@@ -95,7 +97,7 @@ class DriveMVS(nn.Module):
     if cfg.prompt_encoder.enabled:
       self.prompt_encoder = prompt_encoder_lib.PromptEncoder(
           ccfg.embed_dim, tuple(cfg.prompt_encoder.stage_channels), remat="prompt" in remat,
-          dtype=dtype)
+          dtype=dtype, transfer=cfg.get("transfer_source_prompts", False))
     temporal_layer = None
     if dcfg.temporal:
       temporal_layer = functools.partial(temporal.TemporalLayer, num_heads=dcfg.temporal_heads,
@@ -104,6 +106,15 @@ class DriveMVS(nn.Module):
                                prediction_scale=dcfg.prediction_scale, sky_heads=dcfg.sky_heads,
                                temporal_layer=temporal_layer, remat="decoder" in remat,
                                dtype=dtype)
+    # Configs written before the refiner existed have no `prompt_refiner`: disabled.
+    rcfg = cfg.get("prompt_refiner")
+    self._refiner_enabled = bool(rcfg is not None and rcfg.get("enabled", False))
+    if self._refiner_enabled:
+      # float32 whatever the model dtype, as the release (autocast off).
+      self.prompt_refiner = prompt_refiner_lib.PromptRefiner(
+          hidden=rcfg.get("hidden", 64), levels=rcfg.get("levels", 7),
+          feature_proj=rcfg.get("feature_proj", 32),
+          max_residual=rcfg.get("max_residual", 8.0), dtype=jnp.float32)
 
   def __call__(self, batch: Mapping[str, Array], *, train: bool = False,
                depth_range_mode: str = "batch", num_refinement_steps: int = 0,
@@ -133,14 +144,17 @@ class DriveMVS(nn.Module):
       dict with `depth [B,T,H,W]` (finest scale), `depth_scales` / `log_depth_scales` /
       `logits` (lists, finest first, each [B,T,h_i,w_i]); with sky heads `sky_logits`,
       `sky_prob` and `depth_masked_scales` (depth where sky_prob < 0.5, else 0);
-      `depth_range [B,T,2]` used by the last pass; and `aux`: `cost_volume [B,T,h,w,D]`,
+      `depth_range [B,T,2]` used by the last pass; with the prompt refiner `prelim_log_depth`
+      / `prelim_depth [B,T,H,W]` (s0 before the refiner; s0 is the refined one); and `aux`:
+      `cost_volume [B,T,h,w,D]`,
       `depth_planes [B,T,D]`, `lowest_cost [B,T,h,w]`, `overall_mask [B,T,h,w]`,
       `cv_tokens [B,T,L,C]` of the last pass, `passes` (one dict per pass, last included:
       `depth_scales`, `depth_range`, and with return_intermediates `cost_volume`,
       `depth_planes`, `lowest_cost`, `overall_mask`, `cv_patch_embed_tokens`,
       `cv_block0_input`, `cv_fuser_out/before_blockXX`, `cv_outputs` (list of (patch, cls)),
       `depth_logits`, `sky_logits`, `log_depth_scales`, `sky_prob`), `metric_dropped`,
-      `mono_dropped` [B], `metric_valid` [B,T,L] (with the prompt encoder) and, with
+      `mono_dropped` [B], `metric_valid` [B,T,L] (with the prompt encoder),
+      `transferred_prompt` [B,T,H,W] (with `transfer_source_prompts`) and, with
       return_intermediates, `mono_feats`, `matching_feats [B,T,V,h,w,C]`, `src_T_ref`,
       `ref_T_src` [B,T,N,4,4].
     """
@@ -216,6 +230,17 @@ class DriveMVS(nn.Module):
     if cfg.cost_volume.pacv:
       prompts_low = cost_volume_lib.min_pool_prompts(prompt, 4, out_hw=(fh, fw))
 
+    # Source prompts transferred into the reference view (after modality dropout, which
+    # zeroes them with the reference prompt), at full resolution for the prompt encoder
+    # and per source view at the matching resolution for the PACV.
+    transferred_prompt = transferred_low = None
+    if cfg.get("transfer_source_prompts", False):
+      transferred_per_view, transferred_prompt = prompt_transfer.transfer_source_prompts(
+          prompt[:, 1:], K[:, 1:], K[:, 0], ref_T_src, view_valid[:, 1:])  # [BT,N,H,W], [BT,H,W]
+      if cfg.cost_volume.pacv:
+        transferred_low = cost_volume_lib.min_pool_prompts(transferred_per_view, 4,
+                                                           out_hw=(fh, fw))
+
     metric_tokens = metric_valid = None
     temporal_ctx = temporal.TemporalContext(
         num_frames=t, image_hw=(h, w), K=K[:, 0].reshape(b, t, 3, 3),
@@ -235,13 +260,17 @@ class DriveMVS(nn.Module):
                        f"{depth_range_mode!r}")
     if cfg.prompt_encoder.enabled:
       # The prompts are encoded once, with the clip's range (not re-encoded per pass).
-      metric_tokens, metric_valid = self.prompt_encoder(prompt[:, 0], ranges, num_frames=t)
+      metric_tokens, metric_valid = self.prompt_encoder(prompt[:, 0], ranges, num_frames=t,
+                                                        transferred=transferred_prompt)
 
     unflat = lambda x: x.reshape((b, t) + x.shape[1:])
     pass_inputs = dict(feats=feats, ref_invK=ref_invK, src_K=src_K, src_T_ref=src_T_ref,
                        ref_T_src=ref_T_src, view_valid=view_valid, prompts_low=prompts_low,
                        mono_feats=mono_feats, metric_tokens=metric_tokens,
-                       metric_valid=metric_valid, temporal_ctx=temporal_ctx)
+                       metric_valid=metric_valid, temporal_ctx=temporal_ctx,
+                       transferred_prompt=transferred_prompt, transferred_low=transferred_low)
+    # The prompt refiner's reference prompt (kind 0): after modality dropout.
+    pass_inputs["ref_prompt"] = prompt[:, 0]
     statics = dict(b=b, t=t, train=train, return_intermediates=return_intermediates,
                    refine=num_refinement_steps > 0)
     if num_refinement_steps == 0:
@@ -268,6 +297,10 @@ class DriveMVS(nn.Module):
         "depth_range": jnp.stack([d_min, d_max], -1).reshape(b, t, 2),
     }
     out["depth"] = out["depth_scales"][0]
+    if "prelim_log_depth" in final:
+      # The decoder's s0 before the prompt refiner (supervised by `loss.prelim_weight`).
+      out["prelim_log_depth"] = unflat(final["prelim_log_depth"])
+      out["prelim_depth"] = jnp.exp(out["prelim_log_depth"])
     if "sky_logits" in heads:
       out["sky_logits"] = [unflat(x.astype(jnp.float32)) for x in heads["sky_logits"]]
       out["sky_prob"] = [jax.nn.sigmoid(x) for x in out["sky_logits"]]
@@ -286,6 +319,8 @@ class DriveMVS(nn.Module):
     }
     if metric_valid is not None:
       out["aux"]["metric_valid"] = unflat(metric_valid)
+    if transferred_prompt is not None:
+      out["aux"]["transferred_prompt"] = unflat(transferred_prompt)
     if return_intermediates:
       out["aux"].update({
           "mono_feats": [(unflat(p), unflat(c)) for p, c in mono_feats],
@@ -313,13 +348,23 @@ class DriveMVS(nn.Module):
     cost, cv_aux = self.cost_volume(
         feats[:, 0], feats[:, 1:], inputs["ref_invK"], inputs["src_K"], inputs["src_T_ref"],
         inputs["ref_T_src"], inputs["view_valid"][:, 1:], d_min, d_max,
-        prompts=inputs["prompts_low"], train=train)
+        prompts=inputs["prompts_low"], train=train,
+        transferred_prompts=inputs.get("transferred_low"))
     tokens, grid = self.patch_embed(cost.astype(dtype), mono_feats[PATCH_MONO_LAYERS[0]][0],
                                     mono_feats[PATCH_MONO_LAYERS[1]][0])
     outputs, tcc_aux = self.combiner(tokens, grid, [mono_feats[j] for j in FUSE_MONO_LAYERS],
                                      inputs["metric_tokens"], inputs["metric_valid"],
                                      num_frames=t)
-    heads, _ = self.decoder(outputs, grid, temporal_ctx=inputs["temporal_ctx"])
+    heads, dec_aux = self.decoder(outputs, grid, temporal_ctx=inputs["temporal_ctx"])
+    prelim_log_depth = refiner_aux = None
+    if self._refiner_enabled:
+      # Only s0 is refined; the preliminary s0 stays in the outputs (it is supervised too).
+      prelim_logit = heads["depth_logits"][0].astype(jnp.float32)
+      refined, refiner_aux = self._refine(prelim_logit, dec_aux["path_1"], inputs, d_min, d_max,
+                                          t)
+      heads = dict(heads, depth_logits=[refined] + list(heads["depth_logits"][1:]))
+      prelim_log_depth = depth_bins.logits_to_log_depth(prelim_logit, d_min[:, None, None],
+                                                        d_max[:, None, None])
     log_depths = [depth_bins.logits_to_log_depth(x.astype(jnp.float32),
                                                  d_min[:, None, None], d_max[:, None, None])
                   for x in heads["depth_logits"]]
@@ -345,9 +390,45 @@ class DriveMVS(nn.Module):
                                       ("depth_planes", "lowest_cost", "overall_mask")},
              "tokens": tokens, "heads": heads, "log_depths": log_depths, "d_min": d_min,
              "d_max": d_max}
+    if prelim_log_depth is not None:
+      final["prelim_log_depth"] = prelim_log_depth
+      if return_intermediates:
+        record["prelim_log_depth"] = unflat(prelim_log_depth)
+        record["prompt_refiner"] = {k: unflat(a) for k, a in refiner_aux.items()}
     if refine:
       carry = depth_range.refine_depth_range(jnp.exp(log_depths[0]), d_min, d_max)
     return carry, (record, final)
+
+  def _refine(self, prelim_logit: Array, path_1: Array, inputs: Mapping[str, Any],
+              d_min: Array, d_max: Array, t: int):
+    """The prompt refiner on s0 (RELEASE.md §5.7), in the paper's inputs.
+
+    Args:
+      prelim_logit: [B*T,H,W] float32, the decoder's s0 logit.
+      path_1: [B*T,H/2,W/2,F] the decoder's finest fusion features.
+      inputs: pass inputs with `ref_prompt` [B*T,H,W] and `transferred_prompt` ([B*T,H,W] or
+        None) in metres, 0 = none.
+      d_min, d_max: [B*T] this pass's range: prompts become logits with the mapping the
+        decoder's logits use, so the refiner's residuals live in the prediction's space.
+
+    Returns:
+      (refined [B*T,H,W], the refiner's aux).
+    """
+    ref_prompt = inputs["ref_prompt"]
+    transferred = inputs.get("transferred_prompt")
+    if transferred is None:
+      transferred = jnp.zeros_like(ref_prompt)
+    prompts = jnp.stack([ref_prompt, transferred], -1).astype(jnp.float32)  # [B*T,H,W,2]
+    masks = jnp.isfinite(prompts) & (prompts > 0)
+    prompts = jnp.where(masks, prompts, 0.0)
+    logits = depth_bins.depth_to_logit(prompts, d_min[:, None, None, None],
+                                       d_max[:, None, None, None])
+    args = (prelim_logit, path_1.astype(jnp.float32), logits, masks.astype(jnp.float32))
+    if "decoder" in self._remat:
+      # Full-resolution activations like the decoder's heads: one frame at a time.
+      return layers.call_per_frame_remat(self.prompt_refiner, args, t,
+                                         fn=lambda mdl, a: mdl(*a))
+    return self.prompt_refiner(*args)
 
   @staticmethod
   def _frame_ranges(batch: Mapping[str, Array], b: int, t: int) -> jax.Array:

@@ -3,7 +3,8 @@
 What lives here:
 * resizes that reproduce `torch.nn.functional.interpolate` exactly (bilinear with
   align_corners=True to a size or by a scale factor; bilinear align_corners=False by a scale
-  factor; bicubic A=-0.75 by a scale factor with border clamp, as DINOv2's pos-embed resize);
+  factor or to a size; bicubic A=-0.75 by a scale factor with border clamp, as DINOv2's
+  pos-embed resize) and `avg_pool_ceil` (avg_pool2d with ceil_mode=True);
 * `Conv` (explicit symmetric PyTorch padding, padding modes zeros/reflect/replicate) and
   `ConvTransposeKS` (transposed conv with kernel == stride, PyTorch orientation);
 * MVSAnywhere's `BasicBlock`, DPT's `ResidualConvUnit` and `FeatureFusionBlock`, `MLPStack`
@@ -245,6 +246,65 @@ def resize_bilinear_by_scale(x: Array, scale_factor: Union[float, Tuple[float, f
   return _apply_taps(x, -2, idx, w)
 
 
+def _linear_taps_half_pixel_to_size(in_size: int, out_size: int):
+  """Tap tables of bilinear align_corners=False to a size: scale = float32(in) / float32(out)
+  (PyTorch divides in float32 when no scale factor is given), src as `_linear_taps_half_pixel`.
+  """
+  scale = _F32(in_size) / _F32(out_size)
+  src = scale * (np.arange(out_size, dtype=_F32) + _F32(0.5)) - _F32(0.5)
+  return _linear_taps_from_src(np.maximum(src, _F32(0.0)), in_size)
+
+
+def resize_bilinear_to_size(x: Array, out_hw: Tuple[int, int]) -> Array:
+  """`F.interpolate(mode='bilinear', align_corners=False, size=out_hw)`, no antialias.
+
+  Args:
+    x: [..., H, W, C].
+    out_hw: output (H', W').
+
+  Returns:
+    [..., H', W', C]; the input itself when the size is unchanged (PyTorch's taps are then
+    the identity).
+  """
+  _check_hwc(x, "resize_bilinear_to_size")
+  in_h, in_w = x.shape[-3], x.shape[-2]
+  out_h, out_w = int(out_hw[0]), int(out_hw[1])
+  if out_h < 1 or out_w < 1:
+    raise ValueError(f"resize_bilinear_to_size: output size {out_hw} must be >= 1")
+  if (out_h, out_w) == (in_h, in_w):
+    return x
+  idx, w = _linear_taps_half_pixel_to_size(in_h, out_h)
+  x = _apply_taps(x, -3, idx, w)
+  idx, w = _linear_taps_half_pixel_to_size(in_w, out_w)
+  return _apply_taps(x, -2, idx, w)
+
+
+def avg_pool_ceil(x: Array, cell: int) -> Array:
+  """`F.avg_pool2d(x, cell, stride=cell, ceil_mode=True)` (padding 0), channels-last.
+
+  The pooled grid is ceil(H/cell) x ceil(W/cell); a window that overhangs the border is
+  averaged over its in-bounds pixels only (PyTorch's divisor for padding 0).
+
+  Args:
+    x: [..., H, W, C].
+    cell: window size and stride.
+
+  Returns:
+    [..., ceil(H/cell), ceil(W/cell), C].
+  """
+  _check_hwc(x, "avg_pool_ceil")
+  if cell < 1:
+    raise ValueError(f"avg_pool_ceil: cell must be >= 1, got {cell}")
+  h, w, c = x.shape[-3:]
+  oh, ow = -(-h // cell), -(-w // cell)
+  x = pad_hw(x, ((0, oh * cell - h), (0, ow * cell - w)))
+  x = x.reshape(x.shape[:-3] + (oh, cell, ow, cell, c)).sum(axis=(-4, -2))
+  rows = np.minimum(cell, h - cell * np.arange(oh))
+  cols = np.minimum(cell, w - cell * np.arange(ow))
+  count = (rows[:, None] * cols[None, :]).astype(np.float32)[..., None]  # [oh, ow, 1]
+  return x / jnp.asarray(count, x.dtype)
+
+
 def resize_bicubic_by_scale(x: Array, scale_factor: Tuple[float, float],
                             a: float = -0.75) -> Array:
   """`F.interpolate(mode='bicubic', align_corners=False, scale_factor=s)`, no antialias.
@@ -328,6 +388,7 @@ class Conv(nn.Module):
     features: output channels.
     kernel_size: (kh, kw) or an int.
     strides: stride, int or (sh, sw).
+    dilation: kernel dilation, int or (dh, dw) (PyTorch `dilation`).
     padding: int, (ph, pw) or ((top, bottom), (left, right)); never 'SAME' (Flax's SAME pads
       stride-2 convs asymmetrically, PyTorch does not).
     padding_mode: 'zeros' | 'reflect' | 'replicate'.
@@ -343,6 +404,7 @@ class Conv(nn.Module):
   strides: Union[int, Tuple[int, int]] = 1
   padding: PaddingLike = 0
   padding_mode: str = "zeros"
+  dilation: Union[int, Tuple[int, int]] = 1
   use_bias: bool = True
   kernel_init: Initializer = nn.initializers.lecun_normal()
   bias_init: Initializer = nn.initializers.zeros_init()
@@ -368,6 +430,8 @@ class Conv(nn.Module):
       pads = ((0, 0), (0, 0))
     y = jax.lax.conv_general_dilated(
         x, kernel.astype(self.dtype), window_strides=(sh, sw), padding=pads,
+        rhs_dilation=((self.dilation, self.dilation) if isinstance(self.dilation, int)
+                      else tuple(self.dilation)),
         dimension_numbers=("NHWC", "HWIO", "NHWC"))
     if self.use_bias:
       axes = None if self.kernel_axes is None else (self.kernel_axes[-1],)

@@ -17,6 +17,11 @@ into neighbouring invalid pixels, which the pool then ignores, and GroupNorm sta
 pixels. Values at invalid prompt pixels never enter (the logit is forced to 0 there), so the
 output depends on the prompt only through its valid pixels.
 
+With `transfer=True` (`model.transfer_source_prompts`) the source prompts transferred into
+the reference view (`geometry.prompt_transfer`) enter as two more channels, mapped the same
+way, and a token is valid where a reference or a transferred prompt pixel was (the release's
+`max(cur_mask, transfer_mask)`): a frame without its own prompt still gets metric tokens.
+
 H and W must be multiples of 16 (the grid is H/16 x W/16, the same as the cost-volume tokens).
 """
 
@@ -130,17 +135,24 @@ class PromptEncoder(nn.Module):
     remat: rematerialise the stages in the backward pass, one frame at a time (the
       full-resolution first stage dominates the encoder's training memory).
     dtype: compute dtype (params stay float32).
+    transfer: take the source prompts transferred into the reference view
+      (`geometry.prompt_transfer`) as two more input channels, [logit, mask] with the same
+      mapping as the reference prompt; the input is then
+      [logit_ref, mask_ref, logit_transfer, mask_transfer, Y, X] (6 channels, the release's
+      order plus our coordinates) and a token is valid where either kind was. Off: 4 input
+      channels, as before.
   """
   embed_dim: int
   stage_channels: Sequence[int] = STAGE_CHANNELS
   num_groups: int = 8
   remat: bool = False
   dtype: Any = jnp.float32
+  transfer: bool = False
 
   @nn.compact
   def __call__(self, prompt: Array, depth_range: Array,
-               prompt_valid: Array | None = None, num_frames: int = 1
-               ) -> tuple[Array, Array]:
+               prompt_valid: Array | None = None, num_frames: int = 1,
+               transferred: Array | None = None) -> tuple[Array, Array]:
     """Encodes prompts.
 
     Args:
@@ -151,6 +163,8 @@ class PromptEncoder(nn.Module):
       num_frames: T when the rows are B*T frames of clips (b-major): with `remat` the stages
         run one frame index at a time (`layers.call_per_frame_remat`). Results do not depend
         on it.
+      transferred: [B,H,W] float32 metres, 0 = invalid: the transferred source prompts;
+        required with `transfer`, not accepted without.
 
     Returns:
       tokens [B,L,C] with L = (H/16)*(W/16) row-major (zero where the mask is False), and
@@ -176,9 +190,24 @@ class PromptEncoder(nn.Module):
     d_min = depth_range[:, 0, None, None].astype(jnp.float32)
     d_max = depth_range[:, 1, None, None].astype(jnp.float32)
     logit = jnp.where(valid, depth_bins.depth_to_logit(safe_prompt, d_min, d_max), 0.0)
+    channels = [logit[..., None], valid[..., None].astype(jnp.float32)]
+    if self.transfer:
+      if transferred is None or transferred.shape != prompt.shape:
+        raise ValueError(f"PromptEncoder(transfer=True): transferred must be {prompt.shape}, "
+                         f"got {None if transferred is None else transferred.shape}")
+      transferred = transferred.astype(jnp.float32)
+      transferred_valid = jnp.isfinite(transferred) & (transferred > 0)
+      safe_transferred = jnp.where(transferred_valid, transferred, 0.0)
+      transferred_logit = jnp.where(
+          transferred_valid, depth_bins.depth_to_logit(safe_transferred, d_min, d_max), 0.0)
+      channels += [transferred_logit[..., None],
+                   transferred_valid[..., None].astype(jnp.float32)]
+      # As the release: a token is valid where either kind of prompt was.
+      valid = valid | transferred_valid
+    elif transferred is not None:
+      raise ValueError("PromptEncoder: transferred prompts given but transfer=False")
     coords = jnp.broadcast_to(jnp.asarray(normalized_coordinates(h, w)), (b, h, w, 2))
-    x = jnp.concatenate([logit[..., None], valid[..., None].astype(jnp.float32), coords],
-                        axis=-1).astype(self.dtype)
+    x = jnp.concatenate(channels + [coords], axis=-1).astype(self.dtype)
 
     stage = lambda block, inputs: masked_max_pool_2x2(block(inputs[0]), inputs[1])
     for i, width in enumerate(self.stage_channels):

@@ -17,7 +17,7 @@
 `model_config(variant, **overrides)` returns an ml_collections ConfigDict; `configs/*.py` embed
 it as `config.model`, and ablations flip single switches (`cost_volume.pacv`,
 `combiner.metric`, `combiner.mono_refine`, `prompt_encoder.enabled`, `decoder.temporal`,
-`decoder.motion`).
+`decoder.motion`, `transfer_source_prompts`).
 """
 
 from __future__ import annotations
@@ -44,6 +44,10 @@ def _base(embed_dim: int, heads: int, planes: int, dpt_features: int,
   # volume has its own per-plane switch (`cost_volume.remat`).
   c.remat = ()
   c.num_planes = planes
+  # Source prompts transferred into the reference view (geometry/prompt_transfer.py) as two
+  # more prompt-encoder channels and two more PACV absolute inputs per source. Off for
+  # checkpoints made before it existed (their config.json lacks it).
+  c.transfer_source_prompts = False
   c.matching = ml_collections.ConfigDict(dict(feature_dim=16, stem_dim=64, head_dim=128))
   c.cost_volume = ml_collections.ConfigDict(dict(
       pacv=True, plane_chunk=8, abs_hidden=(16, 16), remat=True))
@@ -65,6 +69,10 @@ def _base(embed_dim: int, heads: int, planes: int, dpt_features: int,
       features=dpt_features, out_channels=dpt_out, prediction_scale=1.0, sky_heads=True,
       temporal=True, motion=True, temporal_heads=8))
   c.modality_dropout = ml_collections.ConfigDict(dict(metric=0.5, mono=0.5))
+  # The release's output-space prompt refiner on s0 (models/prompt_refiner.py; params
+  # `prompt_refiner`). Off for checkpoints made before it existed (no key = disabled).
+  c.prompt_refiner = ml_collections.ConfigDict(dict(
+      enabled=False, hidden=64, feature_proj=32, levels=7, max_residual=8.0))
   return c
 
 
@@ -75,6 +83,8 @@ def _mvsanywhere_switches(c: ml_collections.ConfigDict) -> ml_collections.Config
   c.prompt_encoder.enabled = False
   c.decoder.temporal = False
   c.decoder.motion = False
+  c.transfer_source_prompts = False
+  c.prompt_refiner.enabled = False
   c.modality_dropout.metric = 0.0
   c.modality_dropout.mono = 0.0
   return c

@@ -4,7 +4,7 @@ The paper's recipe (DESIGN §6): three groups chosen by regex on '/'-joined para
 each with its own schedule,
 
   matching  `^(matching_encoder|cost_volume)/`                     1e-4, x0.1 after 24k steps
-  tcc       `^(patch_embed|combiner|prompt_encoder|decoder)/`     5e-5 linear to 5e-8 (240k)
+  tcc       `^(patch_embed|combiner|prompt_encoder|decoder|prompt_refiner)/`  5e-5 linear to 5e-8 (240k)
   mono      `^mono_encoder/`                                      5e-6 linear to 5e-9 (240k)
 
 AdamW (0.9, 0.999, 1e-8), decoupled weight decay 1e-4 (lr * wd * param, as PyTorch's AdamW),
@@ -90,7 +90,7 @@ def default_optim_config() -> ml_collections.ConfigDict:
   c.groups = (
       ("matching", r"^(matching_encoder|cost_volume)/"),
       ("mono", r"^mono_encoder/"),
-      ("tcc", r"^(patch_embed|combiner|prompt_encoder|decoder)/"),
+      ("tcc", r"^(patch_embed|combiner|prompt_encoder|decoder|prompt_refiner)/"),
   )
   c.default_group = ""
   c.schedules = ml_collections.ConfigDict()
