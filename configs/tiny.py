@@ -6,9 +6,14 @@
 Same code as the paper model at CPU size: a 12-block ViT of width 96 for the mono encoder and
 the Triple-Cues Combiner, 32 depth planes, 128x160 images, clips of T=2 frames with N=2
 sources, batch 2, prompts synthesised from the GT with 8..64 beams (the benchmark uses 16).
+Plus the parts the authors' release added to make the prompt pay (RELEASE.md): source prompts
+transferred into the reference view, the output-space prompt refiner, prompt modes drawn per
+clip, clip-consistent augmentation, stereo-failure augmentation and a far-range prompt cut.
 Arguments (`configs/tiny.py:steps=300,size=64x96`): `steps`, `size` (HxW,
 multiples of 16), `batch`.
 """
+
+import ml_collections
 
 from drivemvs_jax.config_lib import base_config, parse_arg
 
@@ -43,11 +48,29 @@ def get_config(arg=None):
   config.data.frame_cache_size = 1024
   # A run of a few hundred steps cannot afford to hide each cue half of the time (the paper's
   # 0.5): the prompt branches start at zero and only learn from batches that carry prompts.
-  config.model.modality_dropout.update(metric=0.2, mono=0.2)
+  # The metric cue is now dropped through the prompt mode `none` (below), not the model's
+  # modality dropout; the mono cue keeps its 0.2.
+  config.model.modality_dropout.update(metric=0.0, mono=0.2)
+  # The release's prompt pathways (docs/DECISIONS.md "Prompts that pay"): source prompts in
+  # the reference view (prompt-encoder channels and PACV inputs) and the output-space prompt
+  # refiner, narrow here (hidden 16: ~0.1 s of a 1.7 s CPU train step; the release uses 64).
+  config.model.transfer_source_prompts = True
+  config.model.prompt_refiner.update(enabled=True, hidden=16, feature_proj=16)
+  # Prompt modes per clip (the release's 40/20/20/20) and stereo failures (static sources 15%,
+  # pose-scale error +-30% 25%). The release's far-range prompt cut stays off here: with the
+  # prompt-derived range in training (below) a cut also shrinks the planes' range below the
+  # scene, and the synthetic LiDAR has no range limit to imitate.
+  config.data.prompt_modes = ml_collections.ConfigDict(
+      dict(both=0.4, cur_only=0.2, src_only=0.2, none=0.2))
+  config.data.stereo_failure.update(static_prob=0.15, pose_scale_prob=0.25,
+                                    pose_scale_range=0.3)
+  config.data.prompt_range_cut.prob = 0.0
   # The depth range the planes and the output sigmoid span comes from the prompts in
   # training too (0.5 q02, 2 q98), the rule evaluation uses: the GT rule (min U[0.5,1),
   # max U[1,2)) is dominated by the far background here (~400 m against ~100 m from the
   # prompts), and a network that learnt depth relative to one range is miscalibrated on the
   # other. Only ~2% of the GT pixels lie beyond the prompt range.
   config.data.depth_range.train = "prompt"
+  # Clips without prompts (mode `none`) get the pose heuristic, as evaluation's 'auto' rule.
+  config.data.depth_range.no_prompt = "heuristic"
   return config
