@@ -53,9 +53,10 @@ def get_config(arg=None):
   config.model.modality_dropout.update(metric=0.0, mono=0.2)
   # The release's prompt pathways (docs/DECISIONS.md "Prompts that pay"): source prompts in
   # the reference view (prompt-encoder channels and PACV inputs) and the output-space prompt
-  # refiner, narrow here (hidden 16: ~0.1 s of a 1.7 s CPU train step; the release uses 64).
+  # refiner, narrow here (hidden 8: the train step stays within 10% of the one without these
+  # pathways on this CPU, bench row in the README; hidden 16 cost +14%; the release uses 64).
   config.model.transfer_source_prompts = True
-  config.model.prompt_refiner.update(enabled=True, hidden=16, feature_proj=16)
+  config.model.prompt_refiner.update(enabled=True, hidden=8, feature_proj=8)
   # Prompt modes per clip (the release's 40/20/20/20) and stereo failures (static sources 15%,
   # pose-scale error +-30% 25%). The release's far-range prompt cut stays off here: with the
   # prompt-derived range in training (below) a cut also shrinks the planes' range below the
