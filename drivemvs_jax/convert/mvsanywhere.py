@@ -125,7 +125,7 @@ def map_cost_volume(mapper: common.KeyMapper, src_prefix: str = "",
       raise ValueError(f"'{eps_key}': expected the projection guard 1e-8, found {eps}.")
 
 
-_PACV_ONLY = r"params/(.*/)?(abs_fc\d+|fusion_abs)/.*"
+_PACV_ONLY = r"params/(.*/)?(abs_fc\d+|fusion_abs|hint_fc\d+|hint_out)/.*"
 
 
 def convert_matching_encoder(state_dict: Mapping[str, np.ndarray], *, prefix: str = "",

@@ -77,6 +77,35 @@ def depth_to_logit(depth: Array, d_min: Array, d_max: Array,
   return jnp.where(valid, logit, 0.0)
 
 
+# The release's clip of the normalised value before the logit (`prompt_utils.
+# normalized_log_prompt`, default eps); ours is conventions.LOGIT_CLIP_EPS.
+RELEASE_LOGIT_CLIP_EPS = 1e-6
+
+
+def normalized_log_prompt(depth: Array, mask: Array, d_min: Array, d_max: Array,
+                          eps: float = RELEASE_LOGIT_CLIP_EPS) -> jax.Array:
+  """The release's prompt encoding (RELEASE §5.2): the logit of the prompt, 0 where masked.
+
+  depth is clamped to [d_min, d_max] first, then `p = (log d - log d_min) / (log d_max -
+  log d_min)` and `logit(clip(p, eps, 1 - eps))` computed as log(p / (1 - p)) (torch.logit);
+  0 where `mask <= 0.5`. Unlike `depth_to_logit` the validity comes from `mask`, not from
+  `depth > 0`. The release stacks [logit, mask] as its two channels; this returns the logit.
+
+  Args:
+    depth: [...] metres (values where the mask is off are never used, also not in gradients).
+    mask: [...] float or bool validity.
+    d_min, d_max: broadcastable depth range.
+  """
+  d_min = jnp.asarray(d_min, jnp.float32)
+  d_max = jnp.asarray(d_max, jnp.float32)
+  valid = jnp.asarray(mask, jnp.float32) > 0.5
+  depth = jnp.where(valid, jnp.asarray(depth, jnp.float32), d_min)
+  depth = jnp.minimum(jnp.maximum(depth, d_min), d_max)
+  p = (jnp.log(depth) - jnp.log(d_min)) / (jnp.log(d_max) - jnp.log(d_min))
+  p = jnp.clip(p, eps, 1.0 - eps)
+  return jnp.where(valid, jnp.log(p / (1.0 - p)), 0.0)
+
+
 def logits_to_log_depth(logits: Array, d_min: Array, d_max: Array) -> jax.Array:
   """`log d_min + log(d_max / d_min) * sigmoid(x)` in float32 (MVSAnywhere's output map)."""
   logits = jnp.asarray(logits, jnp.float32)

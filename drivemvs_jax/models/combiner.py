@@ -23,6 +23,12 @@ to zero, so at initialisation the combiner is exactly the MVSAnywhere CV ViT; wi
 `use_mono_refine=False, use_metric=False` it *is* that ViT (same code path, same parameters).
 The cls token takes no part in the cross-attention (it has no grid position): its CA output is 0.
 
+The DriveMVS release fuses its prompt tokens additively instead (RELEASE §5.5,
+`prompt_fusion="additive"`, normally with `use_mono_refine=False, use_metric=False`): right
+after the mono fuser m, F_cv[:, 1:] += PromptFuser_m(F_met) * valid, with PromptFuser_m =
+Linear, exact GELU, zero-initialised Linear; the same prompt tokens feed every fuse point and the
+cls token is unchanged.
+
 Layout: tokens of a clip arrive as [B*T, L, C] with frames contiguous (row b*T + t, the layout of
 the DPT head and the temporal layers); `num_frames` (static) says T. L = h*w row-major.
 
@@ -55,6 +61,9 @@ from drivemvs_jax.models import vit
 Array = jax.Array
 Dtype = Any
 TokenLayer = Tuple[Array, Array]  # (patch tokens [B, L, C], cls [B, C])
+# How prompt tokens enter the CV stream besides the metric cross-attention: not at all, or the
+# release's masked additive fusion.
+PROMPT_FUSIONS = ("none", "additive")
 
 
 def spatial_neighbourhood(grid_hw: Tuple[int, int], radius: int) -> np.ndarray:
@@ -206,6 +215,24 @@ class RefineCrossAttention(nn.Module):
     return jnp.where(query_has_key[..., None], out, jnp.zeros_like(out))
 
 
+class PromptFuser(nn.Module):
+  """The release's prompt fuser: Linear(C, C), exact GELU, Linear(C, C) zero-initialised.
+
+  Params: fc1, fc2 (PyTorch `prompt_feat_fusers.{m}.0`, `.2`).
+  """
+  dtype: Dtype = jnp.float32
+  param_dtype: Dtype = jnp.float32
+
+  @nn.compact
+  def __call__(self, x: Array) -> Array:
+    """x: [B, L, C] -> [B, L, C]."""
+    c = x.shape[-1]
+    # Input axis only, as MVSAnywhere's fusers (cv_encoder.CostVolumeViT.fuse).
+    kw = dict(kernel_axes=(layers.EMBED, None), dtype=self.dtype, param_dtype=self.param_dtype)
+    x = nn.gelu(layers.Dense(c, name="fc1", **kw)(x), approximate=False)
+    return layers.Dense(c, kernel_init=nn.initializers.zeros_init(), name="fc2", **kw)(x)
+
+
 class TripleCuesCombiner(cv_encoder.CostVolumeViT):
   """The TCC: `CostVolumeViT` plus mono refinement and neighbourhood-restricted metric cues.
 
@@ -216,14 +243,19 @@ class TripleCuesCombiner(cv_encoder.CostVolumeViT):
     use_metric: add MaskSA_m on the metric stream and CA_m into the CV stream.
     query_chunk: run SA_m, MaskSA_m and CA_m over chunks of this many queries
       (`masked_attention`); None: all at once.
+    prompt_fusion: PROMPT_FUSIONS; "additive" adds PromptFuser_m(metric_tokens) * metric_valid
+      to the patch tokens after fuser m (the release). Without metric_tokens it adds exactly 0
+      (the release skips the fusers then; the params exist either way).
   Params (new): mono_sa_{m}, metric_sa_{m} (RefineSelfAttention), metric_ca_{m}
-  (RefineCrossAttention), all with zero-initialised `proj`.
+  (RefineCrossAttention), all with zero-initialised `proj`; prompt_fusers_{m} (PromptFuser,
+  zero-initialised `fc2`) with prompt_fusion="additive".
   """
   temporal_radius: int = 1
   spatial_radius: int = 2
   use_mono_refine: bool = True
   use_metric: bool = True
   query_chunk: Optional[int] = None
+  prompt_fusion: str = "none"
 
   @nn.compact
   def __call__(self, tokens: Array, grid_hw: Tuple[int, int], mono_feats: Sequence[TokenLayer],
@@ -244,7 +276,9 @@ class TripleCuesCombiner(cv_encoder.CostVolumeViT):
     Returns:
       (outputs, aux): one (patch [B*T, L, C], cls [B*T, C]) per output block, no final norm;
       aux holds the CostVolumeViT entries plus `metric_ca/before_block{i:02d}` (CA output,
-      [B*T, 1+L, C]) when use_metric.
+      [B*T, 1+L, C]) when use_metric, and with prompt_fusion="additive"
+      `prompt_fuser_out/before_block{i:02d}` (fuser output before the mask, [B*T, L, C]) and
+      `fused_tokens/before_block{i:02d}` (the stream entering block i, [B*T, 1+L, C]).
     """
     bt, l, c = tokens.shape
     if c != self.embed_dim:
@@ -258,9 +292,15 @@ class TripleCuesCombiner(cv_encoder.CostVolumeViT):
     if len(mono_feats) != len(self.fuse_blocks):
       raise ValueError(f"TripleCuesCombiner: {len(self.fuse_blocks)} fuse blocks need as many "
                        f"mono layers, got {len(mono_feats)}")
+    if self.prompt_fusion not in PROMPT_FUSIONS:
+      raise ValueError(f"TripleCuesCombiner.prompt_fusion: unknown {self.prompt_fusion!r}; "
+                       f"expected one of {PROMPT_FUSIONS}")
     kw = dict(attention_impl=self.attention_impl, dtype=self.dtype,
               param_dtype=self.param_dtype)
     sa_kw = dict(kw, query_chunk=self.query_chunk)
+    if self.prompt_fusion == "additive":
+      prompt_tokens, prompt_weight = self._prompt_fusion_inputs(tokens, metric_tokens,
+                                                                metric_valid)
 
     if self.use_metric:
       if metric_tokens is None:
@@ -292,6 +332,12 @@ class TripleCuesCombiner(cv_encoder.CostVolumeViT):
         fused = self.fuse(m, (mono_patch, mono_cls))
         aux[f"fuser_out/before_block{i:02d}"] = fused
         x = x + fused.astype(x.dtype)
+        if self.prompt_fusion == "additive":
+          prompt_fused = PromptFuser(dtype=self.dtype, param_dtype=self.param_dtype,
+                                     name=f"prompt_fusers_{m}")(prompt_tokens)
+          aux[f"prompt_fuser_out/before_block{i:02d}"] = prompt_fused
+          x = jnp.concatenate(
+              [x[:, :1], x[:, 1:] + (prompt_fused * prompt_weight).astype(x.dtype)], axis=1)
         if self.use_metric:
           metric = metric + layers.call_remat(
               self.remat, RefineSelfAttention(self.num_heads, name=f"metric_sa_{m}", **sa_kw),
@@ -301,9 +347,27 @@ class TripleCuesCombiner(cv_encoder.CostVolumeViT):
           ca = jnp.concatenate([jnp.zeros_like(ca[:, :1]), ca], axis=1)  # cls: no CA
           aux[f"metric_ca/before_block{i:02d}"] = ca
           x = x + ca.astype(x.dtype)
+        if self.prompt_fusion == "additive":
+          aux[f"fused_tokens/before_block{i:02d}"] = x
       x, block_outputs = self.run_blocks(i, stop, x)
       self.collect_outputs(i, block_outputs, aux, outputs)
     return outputs, aux
+
+  @nn.nowrap
+  def _prompt_fusion_inputs(self, tokens: Array, metric_tokens: Optional[Array],
+                            metric_valid: Optional[Array]) -> Tuple[Array, Array]:
+    """(prompt tokens [B*T, L, C], weight [B*T, L, 1]) for the additive fusion: zeros without
+    prompts, so the fusers add exactly 0."""
+    bt, l, _ = tokens.shape
+    if metric_tokens is None:
+      return jnp.zeros_like(tokens), jnp.zeros((bt, l, 1), tokens.dtype)
+    if metric_tokens.shape != tokens.shape:
+      raise ValueError(f"TripleCuesCombiner: metric_tokens must be {tokens.shape}, got "
+                       f"{metric_tokens.shape}")
+    if metric_valid is None or metric_valid.shape != (bt, l):
+      raise ValueError(f"TripleCuesCombiner: metric_valid must be [{bt}, {l}], got "
+                       f"{None if metric_valid is None else metric_valid.shape}")
+    return metric_tokens.astype(tokens.dtype), metric_valid.astype(tokens.dtype)[..., None]
 
   @nn.nowrap
   def _cross_attention_mask(self, metric_valid: Array, grid_hw: Tuple[int, int],

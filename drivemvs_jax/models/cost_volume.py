@@ -39,6 +39,15 @@ matching resolution by `min_pool_prompts`) add an absolute branch:
   blocks: `fusion_rel` (32 -> 2, with the bias; loads MVSAnywhere's `mlp.net.4`) and
   `fusion_abs` (16 -> 2, no bias, zero-initialised). At initialisation the PACV therefore
   computes MVSAnywhere's volume exactly.
+Prompt hints (RELEASE §5.3, the release's `hint_mlp`). With `hints=True` a second small MLP
+corrects the (s, w) of every source j, plane d_k and pixel p before the softmax:
+* input h_j = [s, w, c_r, valid_r, c_t, valid_t], with c_r = |log max(P_r(p), 1e-6) -
+  log max(d_k, 1e-6)| for the min-pooled reference prompt P_r and c_t the same for T_j, the
+  prompt transferred from source j (min-pooled), each -1 where invalid (`absolute_log_cost`);
+* `[s, w] += H2 LReLU(H1 LReLU(H0 h_j))` (6 -> 16 -> 16 -> 2, slope 0.01), H2 zero-initialised
+  (`hint_fc0`, `hint_fc1`, `hint_out`; the release's `hint_mlp.net.{0,2,4}`).
+It runs also when every prompt is invalid (inputs -1 and 0), as the release. With `pacv` too,
+(s, w) already holds the absolute branch. The release form is pacv=False, hints=True.
 Softmax over valid source views only (`view_valid`; padded views get -inf, and a sample with no
 valid view gets cost 0). With every view valid this is MVSAnywhere's unmasked softmax.
 
@@ -71,6 +80,8 @@ NORMALIZE_EPS = 1e-12
 ABSENT_COST = -1.0  # The PACV sentinel (DESIGN §2: the only sentinel in the project).
 OVERALL_MASK_BORDER = 2.0
 NUM_META_CHANNELS_EXTRA = 14  # 46 = 2 * C + 14 for C = 16.
+HINT_INPUTS = 6  # (s, w, c_r, valid_r, c_t, valid_t)
+HINT_LOG_FLOOR = 1e-6  # the release's clamp_min before the hint distances' log
 
 
 # ------------------------------------------------------------------------------------------
@@ -227,9 +238,13 @@ class CostVolume(nn.Module):
     remat: rematerialise each plane's computation in training.
     transfer: with pacv, the absolute branch also takes the transferred source prompts
       (`transferred_prompts`); abs_fc0 then has 6 inputs instead of 4.
+    hints: the release's prompt hint MLP on (s, w) (needs `prompts`; `transferred_prompts`
+      optional, absent = none transferred, the release's `disable_prompt_transfer`).
+    hint_hidden: widths of the hint MLP's hidden layers (release: 16, 16).
 
   Params: `rel_fc0` (46 -> 32), `rel_fc1` (32 -> 32), `fusion_rel` (32 -> 2, bias) and, with
-  pacv, `abs_fc0` (4 -> 16), `abs_fc1` (16 -> 16), `fusion_abs` (16 -> 2, no bias, zeros).
+  pacv, `abs_fc0` (4 -> 16), `abs_fc1` (16 -> 16), `fusion_abs` (16 -> 2, no bias, zeros);
+  with hints, `hint_fc0` (6 -> 16), `hint_fc1` (16 -> 16), `hint_out` (16 -> 2, bias, zeros).
   """
   num_planes: int = 64
   pacv: bool = False
@@ -238,6 +253,8 @@ class CostVolume(nn.Module):
   abs_hidden: Sequence[int] = (16, 16)
   remat: bool = True
   transfer: bool = False
+  hints: bool = False
+  hint_hidden: Sequence[int] = (16, 16)
 
   @nn.compact
   def __call__(self, ref_feat: Array, src_feats: Array, ref_invK: Array, src_K: Array,
@@ -258,10 +275,11 @@ class CostVolume(nn.Module):
       view_valid: [B, N] bool; False marks padded source views.
       min_depth, max_depth: [B] depth range (metres).
       prompts: [B, 1 + N, h, w] float32 min-pooled prompts (view 0 reference), 0 = invalid.
-        Required when `pacv`, ignored otherwise.
+        Required when `pacv` or `hints` (the hints read view 0 only), ignored otherwise.
       transferred_prompts: [B, N, h, w] float32 reference-view depth transferred from each
         source view, min-pooled to the matching resolution, 0 = invalid. Required when
-        `pacv` and `transfer`, ignored otherwise.
+        `pacv` and `transfer`; optional with `hints` (None: nothing transferred); ignored
+        otherwise.
       train: rematerialise per plane (if `remat`).
       return_metadata: also return the full per-plane MLP inputs/outputs (parity and
         debugging only: this materialises [B, N, D, h, w, 46]).
@@ -274,7 +292,9 @@ class CostVolume(nn.Module):
         `pose_distance_raw` {combined, r_measure, t_measure} [B, N]; and with
         `return_metadata`: `mlp_input` [B, N, D, h, w, 46], `mlp_output` [B, N, D, h, w, 2]
         and, with pacv, `abs_input` [B, N, D, h, w, 4] = (a_r, a_j, valid_r, valid_j)
-        ([..., 6] with `transfer`: + (a_t, valid_t)).
+        ([..., 6] with `transfer`: + (a_t, valid_t)); with hints, `hint_input`
+        [B, N, D, h, w, 6] = (s, w, c_r, valid_r, c_t, valid_t) and `hint_output`
+        [B, N, D, h, w, 2] (added to (s, w); `mlp_output` is (s, w) before it).
     """
     b, h, w, c = ref_feat.shape
     self._check_inputs(ref_feat, src_feats, ref_invK, src_K, src_T_ref, ref_T_src, view_valid,
@@ -303,6 +323,15 @@ class CostVolume(nn.Module):
         in_abs = width
       fusion_abs = _DenseParams(in_abs, 2, use_bias=False,
                                 kernel_init=nn.initializers.zeros_init(), name="fusion_abs")()
+    if self.hints:
+      hintp = []
+      in_hint = HINT_INPUTS
+      for i, width in enumerate(self.hint_hidden):
+        hintp.append(_DenseParams(in_hint, width, name=f"hint_fc{i}")())
+        in_hint = width
+      # Zero-initialised as the release, so the hints start as the identity.
+      hint_out = _DenseParams(in_hint, 2, kernel_init=nn.initializers.zeros_init(),
+                              name="hint_out")()
 
     # Per-call constants.
     planes = depth_bins.log_depth_planes(min_depth, max_depth, self.num_planes)  # [B, D]
@@ -323,6 +352,12 @@ class CostVolume(nn.Module):
       if self.transfer:
         transferred_prompts = transferred_prompts.astype(f32)  # [B, N, h, w]
         transferred_valid = transferred_prompts > 0
+    if self.hints:
+      hint_ref = prompts[:, 0].astype(f32)  # [B, h, w]
+      hint_ref_valid = hint_ref > 0
+      hint_src = (jnp.zeros((b, n, h, w), f32) if transferred_prompts is None
+                  else transferred_prompts.astype(f32))  # [B, N, h, w]
+      hint_src_valid = hint_src > 0
 
     def project_plane(depth: Array) -> tuple[Array, Array, Array]:
       """depth [B] -> points [B, 1, h, w, 3], uv [B, N, h, w, 2], z [B, N, h, w]."""
@@ -377,10 +412,28 @@ class CostVolume(nn.Module):
         for p in absp:
           h_abs = _lrelu(_dense(h_abs, p))
         out = out + _dense(h_abs, fusion_abs)
+      mlp_out = out
+      hint_in = hint_delta = None
+      if self.hints:
+        # The release clamps both depths at 1e-6 before the log.
+        plane = jnp.maximum(depth, HINT_LOG_FLOOR)[:, None, None]  # [B, 1, 1]
+        c_r = absolute_log_cost(plane, jnp.maximum(hint_ref, HINT_LOG_FLOOR), hint_ref_valid)
+        c_t = absolute_log_cost(plane[:, None], jnp.maximum(hint_src, HINT_LOG_FLOOR),
+                                hint_src_valid)
+        bn = lambda x: jnp.broadcast_to(x[:, None], (b, n, h, w))
+        hint_in = jnp.concatenate([
+            out, jnp.stack([bn(c_r), bn(hint_ref_valid).astype(f32), c_t,
+                            hint_src_valid.astype(f32)], axis=-1)], axis=-1)
+        h_hint = hint_in
+        for p in hintp:
+          h_hint = _lrelu(_dense(h_hint, p))
+        hint_delta = _dense(h_hint, hint_out)
+        out = out + hint_delta
       score, logit = out[..., 0], out[..., 1]
       cost = _masked_softmax_sum(score, logit, valid_b)
       if return_metadata:
-        return cost, meta, out, abs_in
+        return cost, dict(mlp_input=meta, mlp_output=mlp_out, abs_input=abs_in,
+                          hint_input=hint_in, hint_output=hint_delta)
       return cost
 
     fn = jax.checkpoint(per_plane) if (train and self.remat) else per_plane
@@ -406,12 +459,10 @@ class CostVolume(nn.Module):
                               "t_measure": t_measure},
     }
     if return_metadata:
-      _, meta, out, abs_in = result  # each [D, B, N, h, w, ...]
-      to_bn = lambda x: jnp.moveaxis(x, 0, 2)  # -> [B, N, D, h, w, ...]
-      aux["mlp_input"] = to_bn(meta)
-      aux["mlp_output"] = to_bn(out)
-      if abs_in is not None:
-        aux["abs_input"] = to_bn(abs_in)
+      to_bn = lambda x: jnp.moveaxis(x, 0, 2)  # [D, B, N, h, w, ...] -> [B, N, D, h, w, ...]
+      for name, value in result[1].items():
+        if value is not None:
+          aux[name] = to_bn(value)
     return cost, aux
 
   def _check_inputs(self, ref_feat, src_feats, ref_invK, src_K, src_T_ref, ref_T_src,
@@ -435,12 +486,17 @@ class CostVolume(nn.Module):
       if jnp.size(arr) != b:
         raise ValueError(f"CostVolume: {name} must hold B={b} values, found shape "
                          f"{jnp.shape(arr)}.")
-    if self.pacv:
+    if self.pacv or self.hints:
       if prompts is None:
-        raise ValueError("CostVolume(pacv=True) needs prompts [B, 1 + N, h, w].")
+        raise ValueError("CostVolume(pacv=True or hints=True) needs prompts [B, 1 + N, h, w].")
       if tuple(prompts.shape) != (b, 1 + n, h, w):
         raise ValueError(f"CostVolume: prompts must be [B, 1 + N, h, w] = {(b, 1 + n, h, w)} "
                          f"(min-pooled to the matching resolution), found {prompts.shape}.")
+    if self.hints and transferred_prompts is not None and (
+        tuple(transferred_prompts.shape) != (b, n, h, w)):
+      raise ValueError(f"CostVolume(hints=True): transferred_prompts must be [B, N, h, w] = "
+                       f"{(b, n, h, w)}, found {transferred_prompts.shape}.")
+    if self.pacv:
       if self.transfer and (transferred_prompts is None
                             or tuple(transferred_prompts.shape) != (b, n, h, w)):
         raise ValueError(f"CostVolume(transfer=True): transferred_prompts must be [B, N, h, w] "

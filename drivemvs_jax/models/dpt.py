@@ -5,7 +5,9 @@ conv 3x3 s2 p1) -> scratch.layer{1..4}_rn (3x3, no bias) -> refinenets 4..1 (bil
 align_corners=True to the next level's size, x2 for refinenet1) -> 4 depth heads and 4 sky
 heads on path_1..path_4 with upsampling scale (16 * prediction_scale / 2^i) / 8 (2, 1, 0.5,
 0.25: outputs at 1, 1/4, 1/16, ~1/64 of the input, floor sizes). No final activation: the heads
-return raw logits.
+return raw logits. The DriveMVS release (RELEASE §5.6, vectors R.7) upsamples all four heads by
+16 * prediction_scale / 8 = 2 instead (outputs at 1, 1/2, 1/4, 1/8 of the input):
+`head_scales="release"`.
 
 Temporal hook (DESIGN §4.7, REFERENCE §15.1): with `temporal_layer` set, the head calls
 `x = temporal_layer(name=f"temporal_{i}")(x, temporal_ctx)` at VDA's four low-resolution
@@ -13,7 +15,8 @@ points: i=0 on layer_3 after reassemble (before layer3_rn, C = out_channels[2]);
 layer_4 after its stride-2 conv (C = out_channels[3]); i=2 on path_4 after refinenet4 and i=3
 on path_3 after refinenet3 (C = features). x is [B*T, h, w, C] and the layer must return the
 same shape; `temporal_ctx` is passed through untouched. With temporal_layer=None the head is
-MVSAnywhere's exactly.
+MVSAnywhere's exactly. With `TemporalLayer(use_motion=False)` and `head_scales="release"` it is
+the release's `DPTHeadTemporal` (Video-Depth-Anything's motion modules at the same four points).
 """
 from __future__ import annotations
 
@@ -27,6 +30,10 @@ from drivemvs_jax.models import layers
 
 Array = jax.Array
 Dtype = Any
+
+# Output-head upsampling rules: MVSAnywhere's (16 * prediction_scale / 2^i) / 8 per head i, or
+# the DriveMVS release's 16 * prediction_scale / 8 for every head.
+HEAD_SCALES = ("mvsanywhere", "release")
 
 # DPT widths per DINOv2 size (REFERENCE §7): in_channels, features, out_channels.
 DPT_CONFIGS: Dict[str, Dict[str, Any]] = {
@@ -74,6 +81,8 @@ class DPTHead(nn.Module):
     remat: rematerialise the temporal layers, fusion blocks and output heads in the backward
       pass, the output heads one frame at a time (`temporal_ctx.num_frames`): their
       full-resolution activations dominate the decoder's training memory.
+    head_scales: upsampling of the output/sky heads (HEAD_SCALES): "mvsanywhere" (2, 1, 0.5,
+      0.25 for heads 0..3) or "release" (2 for every head, the DriveMVS release).
   Params: projects_{0..3}, resize_layers_{0,1,3}, layer{1..4}_rn, refinenet{1..4},
     output_convs_{0..3}, sky_convs_{0..3} [, temporal_{0..3}].
   """
@@ -85,12 +94,19 @@ class DPTHead(nn.Module):
   temporal_layer: Optional[Callable[..., nn.Module]] = None
   in_channels: Optional[int] = None
   remat: bool = False
+  head_scales: str = "mvsanywhere"
   dtype: Dtype = jnp.float32
   param_dtype: Dtype = jnp.float32
 
   def head_scale(self, i: int) -> float:
-    """Upsampling factor of output head i: (16 * prediction_scale / 2^i) / 8."""
-    return (16.0 * self.prediction_scale / 2 ** i) / 8.0
+    """Upsampling factor of output head i: (16 * prediction_scale / 2^i) / 8 (MVSAnywhere), or
+    16 * prediction_scale / 8 for every head (the release)."""
+    if self.head_scales == "release":
+      return 16.0 * self.prediction_scale / 8.0
+    if self.head_scales == "mvsanywhere":
+      return (16.0 * self.prediction_scale / 2 ** i) / 8.0
+    raise ValueError(f"DPTHead.head_scales: unknown rule {self.head_scales!r}; expected one of "
+                     f"{HEAD_SCALES}")
 
   @nn.compact
   def __call__(self, feats: Sequence[Union[Array, Tuple[Array, Array]]],
@@ -107,8 +123,11 @@ class DPTHead(nn.Module):
     Returns:
       (out, aux). out['depth_logits'] and out['sky_logits'] (when sky_heads): lists of 4
       [B, h_i, w_i] raw logits, finest first, h_0 = 16*ph*prediction_scale,
-      h_1 = 4*ph*prediction_scale, ... (floor). aux: projected_{i}, layer_{1..4},
-      layer_{1..4}_rn, path_{1..4}, output_convs_{i}_upsampled, all channels-last.
+      h_1 = 4*ph*prediction_scale, ... (floor; "release" head scales: h_i = 16*ph*
+      prediction_scale / 2^i). aux: projected_{i}, layer_{1..4}, layer_{1..4}_rn, path_{1..4},
+      output_convs_{i}_upsampled, all channels-last. With a temporal_layer, layer_3, layer_4,
+      path_4 and path_3 are the features entering it and layer_3_temporal, layer_4_temporal,
+      path_4_temporal, path_3_temporal what it returns (the release vectors' names).
     """
     if len(feats) != 4:
       raise ValueError(f"DPTHead: expected 4 feature layers, got {len(feats)}")
@@ -116,13 +135,16 @@ class DPTHead(nn.Module):
     kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
     aux: Dict[str, Array] = {}
 
-    def temporal(i: int, x: Array) -> Array:
+    self.head_scale(0)  # an unknown head_scales rule raises before any work
+
+    def temporal(i: int, x: Array, name: str) -> Array:
       if self.temporal_layer is None:
         return x
       y = layers.call_remat(self.remat, self.temporal_layer(name=f"temporal_{i}"), x,
                             temporal_ctx)
       if y.shape != x.shape:
         raise ValueError(f"DPTHead temporal_{i}: returned {y.shape}, expected {x.shape}")
+      aux[f"{name}_temporal"] = y
       return y
 
     # Reassemble.
@@ -146,10 +168,10 @@ class DPTHead(nn.Module):
         x = layers.Conv(self.out_channels[3], 3, 2, 1, name="resize_layers_3", **kw)(x)
       reassembled.append(x)
     layer_1, layer_2, layer_3, layer_4 = reassembled
-    layer_3 = temporal(0, layer_3)
-    layer_4 = temporal(1, layer_4)
     for i, x in enumerate((layer_1, layer_2, layer_3, layer_4), start=1):
       aux[f"layer_{i}"] = x
+    layer_3 = temporal(0, layer_3, "layer_3")
+    layer_4 = temporal(1, layer_4, "layer_4")
 
     rn = []
     for i, x in enumerate((layer_1, layer_2, layer_3, layer_4), start=1):
@@ -164,14 +186,15 @@ class DPTHead(nn.Module):
       return layers.call_remat(self.remat, block, *inputs, size=size)
 
     path_4 = fusion(4, layer_4_rn, size=layer_3_rn.shape[1:3])
-    path_4 = temporal(2, path_4)
+    aux["path_4"] = path_4
+    path_4 = temporal(2, path_4, "path_4")
     path_3 = fusion(3, path_4, layer_3_rn, size=layer_2_rn.shape[1:3])
-    path_3 = temporal(3, path_3)
+    aux["path_3"] = path_3
+    path_3 = temporal(3, path_3, "path_3")
     path_2 = fusion(2, path_3, layer_2_rn, size=layer_1_rn.shape[1:3])
     path_1 = fusion(1, path_2, layer_1_rn)
     paths = (path_1, path_2, path_3, path_4)
-    for i, x in enumerate(paths, start=1):
-      aux[f"path_{i}"] = x
+    aux["path_2"], aux["path_1"] = path_2, path_1
 
     # Heads. With remat they run one frame at a time: their full-resolution activations are
     # the decoder's largest training memory.

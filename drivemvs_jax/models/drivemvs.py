@@ -83,7 +83,8 @@ class DriveMVS(nn.Module):
     self.cost_volume = cost_volume_lib.CostVolume(
         cfg.num_planes, cfg.cost_volume.pacv, cfg.cost_volume.plane_chunk,
         abs_hidden=tuple(cfg.cost_volume.abs_hidden), remat=cfg.cost_volume.remat,
-        transfer=cfg.get("transfer_source_prompts", False))
+        transfer=cfg.get("transfer_source_prompts", False),
+        hints=cfg.cost_volume.get("hints", False))
     self.patch_embed = cv_encoder.CostVolumePatchEmbed(
         ccfg.embed_dim, tuple(cfg.patch_embed.num_ch_outs), tuple(cfg.patch_embed.num_ch_proj),
         dtype=dtype)
@@ -227,7 +228,9 @@ class DriveMVS(nn.Module):
     src_K = K_match[:, 1:]
 
     prompts_low = None
-    if cfg.cost_volume.pacv:
+    # The release's hint MLP (`cost_volume.hints`) reads the same min-pooled prompts.
+    cv_prompts = cfg.cost_volume.pacv or cfg.cost_volume.get("hints", False)
+    if cv_prompts:
       prompts_low = cost_volume_lib.min_pool_prompts(prompt, 4, out_hw=(fh, fw))
 
     # Source prompts transferred into the reference view (after modality dropout, which
@@ -237,7 +240,7 @@ class DriveMVS(nn.Module):
     if cfg.get("transfer_source_prompts", False):
       transferred_per_view, transferred_prompt = prompt_transfer.transfer_source_prompts(
           prompt[:, 1:], K[:, 1:], K[:, 0], ref_T_src, view_valid[:, 1:])  # [BT,N,H,W], [BT,H,W]
-      if cfg.cost_volume.pacv:
+      if cv_prompts:
         transferred_low = cost_volume_lib.min_pool_prompts(transferred_per_view, 4,
                                                            out_hw=(fh, fw))
 

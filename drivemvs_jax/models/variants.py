@@ -49,8 +49,10 @@ def _base(embed_dim: int, heads: int, planes: int, dpt_features: int,
   # checkpoints made before it existed (their config.json lacks it).
   c.transfer_source_prompts = False
   c.matching = ml_collections.ConfigDict(dict(feature_dim=16, stem_dim=64, head_dim=128))
+  # hints: the release's prompt hint MLP on the cost volume's (s, w) (RELEASE §5.3); off for
+  # checkpoints made before it existed (no key = off).
   c.cost_volume = ml_collections.ConfigDict(dict(
-      pacv=True, plane_chunk=8, abs_hidden=(16, 16), remat=True))
+      pacv=True, plane_chunk=8, abs_hidden=(16, 16), remat=True, hints=False))
   c.mono = ml_collections.ConfigDict(dict(
       embed_dim=embed_dim, depth=12, num_heads=heads, mlp_ratio=4.0,
       layers=(0, 2, 4, 5, 8, 11)))
@@ -62,12 +64,21 @@ def _base(embed_dim: int, heads: int, planes: int, dpt_features: int,
       mono_refine=True, metric=True, spatial_radius=4, temporal_radius=1,
       # SA_m, MaskSA_m and CA_m over chunks of this many queries, one after the other (0: all
       # at once); the full model's CA logits [B*T, heads, L, T*L] are 1.1 GB at 640x480, T=4.
-      query_chunk=0))
+      query_chunk=0,
+      # Prompt tokens also added to the CV stream after each fuser, masked (models/combiner.py:
+      # "none" or the release's "additive"; params `prompt_fusers_{m}`; no key = "none").
+      prompt_fusion="none"))
+  # style: "paper" or "release" (models/prompt_encoder.py; no key = "paper"); drivemvs.py
+  # does not read it yet.
   c.prompt_encoder = ml_collections.ConfigDict(dict(enabled=True,
-                                                    stage_channels=(32, 64, 128, 256)))
+                                                    stage_channels=(32, 64, 128, 256),
+                                                    style="paper"))
   c.decoder = ml_collections.ConfigDict(dict(
       features=dpt_features, out_channels=dpt_out, prediction_scale=1.0, sky_heads=True,
-      temporal=True, motion=True, temporal_heads=8))
+      temporal=True, motion=True, temporal_heads=8,
+      # Output/sky head upsampling (models/dpt.py): "mvsanywhere" (x2, x1, x1/2, x1/4) or the
+      # release's x2 for all four heads (no key = "mvsanywhere").
+      head_scales="mvsanywhere"))
   c.modality_dropout = ml_collections.ConfigDict(dict(metric=0.5, mono=0.5))
   # The release's output-space prompt refiner on s0 (models/prompt_refiner.py; params
   # `prompt_refiner`). Off for checkpoints made before it existed (no key = disabled).
