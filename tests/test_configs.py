@@ -27,6 +27,8 @@ REQUIRED_TRAIN_KEYS = ("num_steps", "batch_size", "log_every", "checkpoint_every
     ("configs/mvsanywhere.py", "size=vectors"),
     ("configs/ablations/pacv_off.py", None), ("configs/ablations/tcc_off.py", "base=full"),
     ("configs/ablations/std_off.py", None), ("configs/ablations/no_temporal_loss.py", None),
+    ("configs/release.py", None), ("configs/release.py", "size=full,synthetic"),
+    ("configs/release.py", "size=tiny"), ("configs/release.py", "size=vectors"),
 ])
 def test_configs_load_with_required_fields(path, arg):
   c = load(path, arg)
@@ -47,6 +49,20 @@ def test_ablations_flip_exactly_their_switch():
   assert not load("configs/ablations/std_off.py").model.decoder.temporal
   assert load("configs/ablations/no_temporal_loss.py").loss.beta == 0.0
   assert load("configs/mvsanywhere.py", "size=tiny").model.cost_volume.pacv is False
+
+
+def test_release_tiny_is_tiny_with_the_release_model():
+  """The release's model on configs/tiny.py's data and recipe; the full size keeps the
+  release's 4,000 updates as 8,000 batches of two accumulated halves."""
+  tiny = load("configs/tiny.py", "steps=500").to_dict()
+  release = load("configs/release.py", "size=tiny,steps=500").to_dict()
+  assert release["model"]["form"] == "release" and tiny["model"]["form"] == "paper"
+  del tiny["model"], release["model"]
+  assert release == tiny
+  full = load("configs/release.py")
+  assert full.model.form == "release" and full.train.num_steps == 8000
+  assert full.optim.grad_accum_steps == 2 and full.optim.groups[0][0] == "prompt"
+  assert full.optim.schedules.matching.boundaries == (2800, 3600)
 
 
 def test_mvsanywhere_tiny_is_tiny_without_the_drivemvs_branches():

@@ -4,6 +4,8 @@
         --config configs/mvsanywhere.py --out weights/mvsa
     python -m drivemvs_jax.convert --kind depth_anything_v2 --input depth_anything_v2_vitb.pth \
         --config configs/full.py --out weights/dav2_b
+    python -m drivemvs_jax.convert --kind drivemvs_release --input drivemvs.ckpt \
+        --config configs/release.py --out weights/release
 
 Kinds (see `convert/mvsanywhere.py`):
 * `mvsanywhere`: a whole MVSAnywhere DepthModel; DriveMVS's own branches keep their
@@ -11,6 +13,10 @@ Kinds (see `convert/mvsanywhere.py`):
 * `depth_anything_v2`: `pretrained.*` -> mono encoder, `depth_head.*` -> decoder.
 * `dinov2`: a DINOv2 hub checkpoint -> mono encoder and the combiner's blocks (`--targets`).
 * `resnet18`: an (anti-aliased) ResNet-18 -> matching encoder stem and layer1.
+* `drivemvs_release`: a whole DriveMVS release `DepthModel` (the authors' Lightning `.ckpt`,
+  whose `state_dict` holds the vectors README R.8 keys, or the same keys in a .safetensors /
+  .npz) into the release form (`model.form="release"`, `configs/release.py`); every model
+  variable must come from the file (`convert/release.py::convert_release`).
 Everything the file does not provide keeps the values of a fresh initialisation of the model
 (seed `--seed`). The model comes from `--config` (a `configs/*.py` whose `get_config()` has a
 `model` field; `FILE:arg` passes `arg`) or from `--variant`.
@@ -37,10 +43,13 @@ from flax.core import meta as flax_meta
 
 from drivemvs_jax.convert import common
 from drivemvs_jax.convert import mvsanywhere as convert_mvsa
+from drivemvs_jax.convert import release as convert_release
 from drivemvs_jax.models import drivemvs
 from drivemvs_jax.models import variants
 
-KINDS = ("mvsanywhere", "depth_anything_v2", "dinov2", "resnet18")
+KINDS = ("mvsanywhere", "depth_anything_v2", "dinov2", "resnet18", "drivemvs_release")
+# --variant default per kind (without --config).
+DEFAULT_VARIANT = {"mvsanywhere": "mvsanywhere", "drivemvs_release": "release"}
 REPORT_FILE = "conversion_report.txt"
 
 
@@ -100,6 +109,15 @@ def convert_state_dict(kind: str, state_dict: Mapping[str, np.ndarray],
     template = template_variables(model_config, seed, real=convert_mvsa.NEW_BRANCHES)
     variables, report = convert_mvsa.convert_mvsanywhere_checkpoint(state_dict,
                                                                      template=template)
+  elif kind == "drivemvs_release":
+    form = model_config.get("form", "paper")
+    if form != "release":
+      raise ValueError(f"--kind drivemvs_release: the model config has model.form={form!r}; "
+                       "expected 'release' (--config configs/release.py[:size=...] or "
+                       "--variant release)")
+    # Every variable comes from the checkpoint: shapes are enough.
+    template = template_variables(model_config, seed, real=())
+    variables, report = convert_release.convert_release(state_dict, template=template)
   else:
     template = template_variables(model_config, seed)
     if kind == "depth_anything_v2":
@@ -159,13 +177,14 @@ def main(argv: Sequence[str] | None = None) -> int:
   parser.add_argument("--config", default=None, help="configs/*.py[:arg] with get_config()")
   parser.add_argument("--variant", default=None,
                       help=f"model variant without --config: {variants.VARIANTS} (default: "
-                           "'mvsanywhere' for --kind mvsanywhere, else 'full')")
+                           "'mvsanywhere' for --kind mvsanywhere, 'release' for --kind "
+                           "drivemvs_release, else 'full')")
   parser.add_argument("--targets", default="mono_encoder,combiner",
                       help="--kind dinov2: comma-separated targets")
   parser.add_argument("--seed", type=int, default=0, help="init seed of what is not converted")
   parser.add_argument("--out", required=True, help="new output directory")
   args = parser.parse_args(argv)
-  variant = args.variant or ("mvsanywhere" if args.kind == "mvsanywhere" else "full")
+  variant = args.variant or DEFAULT_VARIANT.get(args.kind, "full")
   model_config = load_model_config(args.config, variant)
   state_dict = common.load_state_dict(args.input)
   variables, report = convert_state_dict(args.kind, state_dict, model_config, seed=args.seed,

@@ -3,7 +3,8 @@
 Small map functions, one per release module, each writing into a `common.KeyMapper`; the
 vector files' `params/` hold one module's tensors without prefix (src_prefix ''), a release
 checkpoint holds them under the module's attribute path (e.g. 'cost_volume.hint_mlp.',
-'cost_volume_net.prompt_embed.'). Names and shapes: vectors README R.8.
+'cost_volume_net.prompt_embed.'). Names and shapes: vectors README R.8. `convert_release`
+assembles them (and the MVSAnywhere / ViT / DPT maps) into the whole release-form model.
 """
 
 from __future__ import annotations
@@ -15,6 +16,8 @@ from typing import Any
 import numpy as np
 
 from drivemvs_jax.convert import common
+from drivemvs_jax.convert import mvsanywhere as convert_mvsa
+from drivemvs_jax.convert import prompt_refiner as convert_refiner
 from drivemvs_jax.convert import vit_dpt
 from drivemvs_jax.models import temporal
 
@@ -241,3 +244,93 @@ def map_prompt_fusers(mapper: common.KeyMapper, src_prefix: str = PROMPT_FUSERS_
   for m in range(num_fusers):
     mapper.linear(f"{src_prefix}{m}.0", _join(dst_prefix, f"prompt_fusers_{m}", "fc1"))
     mapper.linear(f"{src_prefix}{m}.2", _join(dst_prefix, f"prompt_fusers_{m}", "fc2"))
+
+
+# ------------------------------------------------------------------------------------------
+# The whole release `DepthModel` (vectors README R.8) -> the release form's DriveMVS tree.
+# ------------------------------------------------------------------------------------------
+
+# Where the release keeps each of our top-level modules.
+RELEASE_SOURCES = {
+    "matching_encoder": "matching_model.",
+    "cost_volume": "cost_volume.",
+    "mono_encoder": "encoder.model.",
+    "patch_embed": "cost_volume_net.patch_embed.",
+    "combiner": "cost_volume_net.",
+    "prompt_encoder": PROMPT_EMBED_PREFIX,
+    "decoder": "depth_decoder.",
+    "prompt_refiner": convert_refiner.RELEASE_PREFIX,
+}
+# Training-loss pixel grids (`compute_normals.*`, `mv_depth_loss.*`) and BatchNorm counters:
+# in a release checkpoint, not part of the network.
+RELEASE_LOSS_BUFFERS = (r"mv_depth_loss\..*", r"compute_normals\..*", r".*num_batches_tracked")
+
+
+def convert_release(state_dict: Mapping[str, np.ndarray], *,
+                    template: Mapping[str, Any] | None = None
+                    ) -> tuple[dict[str, Any], common.ConversionReport]:
+  """A DriveMVS release `DepthModel` state dict -> the variables {params, batch_stats} of the
+  release form (`variants.model_config("release" | "release_vectors" | ...)`).
+
+  Key map (vectors README R.8): `matching_model.*` -> matching_encoder; `cost_volume.mlp.*`
+  and `cost_volume.hint_mlp.*` -> cost_volume (the buffers `linear_ramp_1d11`,
+  `backprojector.pix_coords_13N` and `projector.eps` are checked against what this port
+  computes, then dropped); `encoder.model.*` -> mono_encoder/vit;
+  `cost_volume_net.patch_embed.*` -> patch_embed; `cost_volume_net.{model, cv_feat_fusers,
+  prompt_feat_fusers}.*` -> combiner (the CV ViT's unused `patch_embed`, `norm`,
+  `mask_token` skipped); `cost_volume_net.prompt_embed.*` -> prompt_encoder;
+  `depth_decoder.*` with its `motion_modules` -> decoder (each `pos_encoder.pe` checked
+  against the sinusoidal table our temporal layers compute, refinenet4's never-run
+  `resConfUnit1` skipped); `prompt_refiner.*` -> prompt_refiner. The loss helpers
+  (`RELEASE_LOSS_BUFFERS`) are skipped on purpose. The release's optional pathways (hint
+  MLP, prompt tokens, refiner, motion modules) are converted when the checkpoint has them;
+  the model config must have the same ones (a template leaf without a source, or a source
+  the model lacks, raises naming it).
+
+  Args:
+    state_dict: flat PyTorch names -> arrays (`common.load_state_dict` unwraps a Lightning
+      checkpoint's `state_dict`).
+    template: release-form DriveMVS variables (or their shapes,
+      `convert.__main__.template_variables(config, real=())`); every tensor is shape-checked
+      against it and every leaf must be written; the result has its layout of transformer
+      blocks (per block, or stacked with `scan_blocks`). None: the converted tensors as they
+      are, per block.
+
+  Returns:
+    (variables, report); `report.unused` names source tensors that were not consumed.
+  """
+  tmpl = None
+  if template is not None:
+    if "params" not in template:
+      raise KeyError(f"template must be a variables dict with 'params' (and 'batch_stats'); "
+                     f"found top-level keys {sorted(template)}")
+    tmpl = {k: v for k, v in template.items() if k in ("params", "batch_stats")}
+  tmpl, layout = vit_dpt.per_block_template(tmpl)
+  mapper = common.KeyMapper(state_dict, template=tmpl,
+                            source_name="DriveMVS release checkpoint")
+  has = lambda prefix: bool(mapper.keys(prefix))
+  src = RELEASE_SOURCES
+  convert_mvsa.map_matching_encoder(mapper, src["matching_encoder"], "matching_encoder")
+  convert_mvsa.map_cost_volume(mapper, src["cost_volume"], "cost_volume")
+  if has(HINT_MLP_PREFIX):
+    map_hint_mlp(mapper, HINT_MLP_PREFIX, "cost_volume")
+  depth_of = lambda prefix: vit_dpt.dinov2_arch(state_dict, prefix)["depth"]
+  vit_dpt.map_dinov2(mapper, src["mono_encoder"], "mono_encoder/vit",
+                     depth_of(src["mono_encoder"]))
+  vit_dpt.map_cv_patch_embed(mapper, src["patch_embed"], "patch_embed")
+  fusers = [k for k in mapper.keys(f"{src['combiner']}cv_feat_fusers.")
+            if k.endswith(".0.weight")]
+  vit_dpt.map_cv_vit(mapper, src["combiner"], "combiner", depth_of(f"{src['combiner']}model."),
+                     num_fusers=len(fusers))
+  if has(PROMPT_FUSERS_PREFIX):
+    map_prompt_fusers(mapper, PROMPT_FUSERS_PREFIX, "combiner")
+  if has(src["prompt_encoder"]):
+    map_prompt_embed(mapper, src["prompt_encoder"], "prompt_encoder")
+  if has(RELEASE_MOTION_PREFIX):
+    map_temporal_dpt_head(mapper, src["decoder"], "decoder")
+  else:  # the release's plain `dpt` decoder (configs/drivemvs/mvsanywhere_baseline.yaml)
+    vit_dpt.map_dpt_head(mapper, src["decoder"], "decoder")
+  if has(src["prompt_refiner"]):
+    convert_refiner.map_prompt_refiner(mapper, src["prompt_refiner"], "prompt_refiner")
+  variables, report = mapper.finish(allow_unused=RELEASE_LOSS_BUFFERS)
+  return vit_dpt.apply_block_layout(variables, layout), report

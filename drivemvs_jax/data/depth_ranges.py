@@ -37,13 +37,15 @@ import numpy as np
 
 from drivemvs_jax import conventions
 from drivemvs_jax.data import transforms
+from drivemvs_jax.models import depth_range as model_depth_range
 
 RANGE_RULES = ("auto", "prompt", "heuristic", "gt", "fixed", "mvsanywhere")
 
-# The release's static-clip guards (DepthModel.estimate_depth_range).
-STATIC_MAX_DEPTH = 1e-3
-STATIC_MIN_RATIO = 1.5
-NEAR_PLANE_DIVISOR = 1000.0
+# The release's static-clip guards (DepthModel.estimate_depth_range), shared with the model's
+# in-graph release rule (`models.depth_range.release_depth_range`).
+STATIC_MAX_DEPTH = model_depth_range.STATIC_MAX_DEPTH
+STATIC_MIN_RATIO = model_depth_range.STATIC_MIN_RATIO
+NEAR_PLANE_DIVISOR = model_depth_range.NEAR_PLANE_DIVISOR
 
 
 def check_rule(rule: str, what: str = "eval.depth_range") -> str:

@@ -50,6 +50,25 @@ def compose(a_T_b: Array, b_T_c: Array) -> Array:
   return a_T_b @ b_T_c
 
 
+def compose_sequential(a_T_b: Array, b_T_c: Array) -> jax.Array:
+  """`a_T_b @ b_T_c` (jnp, float32) with each entry summed over k = 0, 1, 2, 3 in order and
+  every product rounded before its addition: PyTorch's CPU float32 product of 4x4 poses bit
+  for bit (measured on the release vectors). XLA's dot, and the multiply-adds it fuses under
+  jit, differed from it by an ulp in 6 of the public clip's 144 entries, enough to move 459
+  depths of the release's prompt transfer (`geometry.prompt_transfer`), exact otherwise.
+  """
+  a_T_b = jnp.asarray(a_T_b, jnp.float32)
+  b_T_c = jnp.asarray(b_T_c, jnp.float32)
+  out = None
+  for k in range(a_T_b.shape[-1]):
+    p = a_T_b[..., :, k, None] * b_T_c[..., None, k, :]
+    # LLVM does not contract a multiply into an add through a select (the identity here:
+    # p == p fails only for NaN).
+    p = jnp.where(p == p, p, 0.0)
+    out = p if out is None else out + p
+  return out
+
+
 def relative_pose(a_T_world: Array, b_T_world: Array) -> Array:
   """Pose of frame b seen from frame a: `a_T_b = a_T_world @ world_T_b`, `[..., 4, 4]`."""
   return a_T_world @ invert_pose(b_T_world)

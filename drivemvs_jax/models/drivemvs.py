@@ -14,6 +14,19 @@ Every branch DriveMVS adds to MVSAnywhere starts at a zero-initialised output pr
 with MVSAnywhere weights and the new branches at init the model computes MVSAnywhere's depth
 for any T. The `mvsanywhere` variant switches the new branches off entirely.
 
+Two forms (`model.form`, docs/DECISIONS.md "Model"). "paper" is the above. "release" is the
+authors' release (RELEASE.md §4, the `release*` variants), the same modules wired in the
+release's order: reference prompt and the source prompts transferred into it; the depth
+range (the release's in-graph rule with depth_range_mode="release"); the cost volume with
+the prompt hint MLP; per pass, the release's prompt encoding with that pass's range
+(`prompt_encoder.release_prompt_channels`: [logit_cur, mask_cur, logit_transfer,
+mask_transfer]) into the release prompt encoder, whose tokens the CV ViT adds after its
+fusers (`combiner.prompt_fusion="additive"`); the DPT head with x2 heads and VDA's temporal
+modules; the prompt refiner on s0 with that same encoded tensor; the prelim (pre-refiner) s0
+kept as an output. Each part keeps its own switch, as the release's `disable_prompt_*`
+options: with the transfer off the transferred prompt is all zero, without the prompt
+encoder no tokens are fused, and so on.
+
 Top-level parameter names (used by the optimiser groups and the converters):
 `matching_encoder`, `cost_volume`, `mono_encoder`, `patch_embed`, `combiner`,
 `prompt_encoder`, `decoder`, `prompt_refiner` (with `model.prompt_refiner.enabled`).
@@ -40,6 +53,8 @@ from drivemvs_jax.models import prompt_refiner as prompt_refiner_lib
 from drivemvs_jax.models import temporal, variants, vit
 
 Array = Any
+
+DEPTH_RANGE_MODES = ("batch", "mvsanywhere", "release")
 
 # Optional batch key: camera-to-world poses [B,T,V,4,4]. When given, the relative poses are
 # formed from it exactly as MVSAnywhere does (`src_T_world @ world_T_ref`), instead of from our
@@ -68,6 +83,10 @@ class DriveMVS(nn.Module):
     cfg = self.config
     dtype = _dtype(cfg.dtype)
     mcfg, ocfg, ccfg, dcfg = cfg.matching, cfg.mono, cfg.combiner, cfg.decoder
+    # Configs written before the release form existed have no `form`: the paper's.
+    self._form = cfg.get("form", "paper")
+    if self._form not in variants.FORMS:
+      raise ValueError(f"model.form={self._form!r}: expected one of {variants.FORMS}")
     remat = tuple(cfg.get("remat", ()))
     unknown = sorted(set(remat) - set(variants.REMAT_PARTS))
     if unknown:
@@ -93,12 +112,14 @@ class DriveMVS(nn.Module):
         fuse_blocks=tuple(ccfg.fuse_blocks), output_blocks=tuple(ccfg.output_blocks),
         temporal_radius=ccfg.temporal_radius, spatial_radius=ccfg.spatial_radius,
         use_mono_refine=ccfg.mono_refine, use_metric=ccfg.metric,
-        query_chunk=ccfg.get("query_chunk") or None, dtype=dtype,
+        query_chunk=ccfg.get("query_chunk") or None,
+        prompt_fusion=ccfg.get("prompt_fusion", "none"), dtype=dtype,
         scan_blocks=cfg.get("scan_blocks", False), remat="combiner" in remat)
     if cfg.prompt_encoder.enabled:
       self.prompt_encoder = prompt_encoder_lib.PromptEncoder(
           ccfg.embed_dim, tuple(cfg.prompt_encoder.stage_channels), remat="prompt" in remat,
-          dtype=dtype, transfer=cfg.get("transfer_source_prompts", False))
+          dtype=dtype, transfer=cfg.get("transfer_source_prompts", False),
+          style=cfg.prompt_encoder.get("style", "paper"))
     temporal_layer = None
     if dcfg.temporal:
       temporal_layer = functools.partial(temporal.TemporalLayer, num_heads=dcfg.temporal_heads,
@@ -106,7 +127,7 @@ class DriveMVS(nn.Module):
     self.decoder = dpt.DPTHead(dcfg.features, tuple(dcfg.out_channels),
                                prediction_scale=dcfg.prediction_scale, sky_heads=dcfg.sky_heads,
                                temporal_layer=temporal_layer, remat="decoder" in remat,
-                               dtype=dtype)
+                               head_scales=dcfg.get("head_scales", "mvsanywhere"), dtype=dtype)
     # Configs written before the refiner existed have no `prompt_refiner`: disabled.
     rcfg = cfg.get("prompt_refiner")
     self._refiner_enabled = bool(rcfg is not None and rcfg.get("enabled", False))
@@ -131,10 +152,14 @@ class DriveMVS(nn.Module):
         maps prompts with the pass-0 heuristic range.
       train: batch statistics in BatchNorm, rematerialised cost volume, and modality dropout
         (needs a 'dropout' rng when the config's dropout probabilities are > 0).
-      depth_range_mode: "batch" uses `batch["depth_range"]` (training: from GT; evaluation:
-        from prompts, computed by the data pipeline); "mvsanywhere" uses MVSAnywhere's
-        pose heuristic per frame over the valid source views (for parity and prompt-free
-        baselines; it degenerates for a static camera).
+      depth_range_mode: DEPTH_RANGE_MODES. "batch" uses `batch["depth_range"]` (training:
+        from GT; evaluation: from prompts, computed by the data pipeline); "mvsanywhere" uses
+        MVSAnywhere's pose heuristic per frame over the valid source views (for parity and
+        prompt-free baselines; it degenerates for a static camera); "release" the release's
+        test-time rule per clip (`depth_range.release_depth_range`: the guarded heuristic
+        shared over the clip, replaced by 0.5 q(0.002) / 2 q(0.998) of the clip's reference
+        and transferred prompts when it has any). With refinement passes the release form
+        shares each refined range over the clip, as the release.
       num_refinement_steps: extra passes with MVSAnywhere's refined range (test time; the
         encoders run once and are reused).
       return_intermediates: also return, per pass, everything the reference vectors record
@@ -152,12 +177,20 @@ class DriveMVS(nn.Module):
       `cv_tokens [B,T,L,C]` of the last pass, `passes` (one dict per pass, last included:
       `depth_scales`, `depth_range`, and with return_intermediates `cost_volume`,
       `depth_planes`, `lowest_cost`, `overall_mask`, `cv_patch_embed_tokens`,
-      `cv_block0_input`, `cv_fuser_out/before_blockXX`, `cv_outputs` (list of (patch, cls)),
-      `depth_logits`, `sky_logits`, `log_depth_scales`, `sky_prob`), `metric_dropped`,
-      `mono_dropped` [B], `metric_valid` [B,T,L] (with the prompt encoder),
-      `transferred_prompt` [B,T,H,W] (with `transfer_source_prompts`) and, with
-      return_intermediates, `mono_feats`, `matching_feats [B,T,V,h,w,C]`, `src_T_ref`,
-      `ref_T_src` [B,T,N,4,4].
+      `cv_block0_input`, `cv_fuser_out/before_blockXX`, the combiner's
+      `prompt_fuser_out/...`, `fused_tokens/...` and `metric_ca/...`, `cv_outputs` (list of
+      (patch, cls)), `depth_logits` (s0 refined with the refiner), `sky_logits`,
+      `log_depth_scales`, `decoder` (the DPT head's aux: `layer_{i}`, `layer_{i}_rn`,
+      `path_{i}`, `*_temporal`, channels-last), with the prompt encoder `metric_tokens`
+      [B,T,L,C] and `metric_valid` [B,T,L], in the release form `prompt_tokens_in`
+      [B,T,H,W,4], with the refiner `prelim_logit`, `prelim_log_depth`, `prompt_refiner`),
+      `metric_dropped`, `mono_dropped` [B], `metric_valid` [B,T,L] (with the prompt encoder,
+      of the last pass), `transferred_prompt` [B,T,H,W] (with `transfer_source_prompts`),
+      with depth_range_mode="release" `depth_range_rule` (`release_depth_range`'s aux: per
+      frame [B,T], per clip [B]) and, with return_intermediates, `mono_feats`,
+      `matching_feats [B,T,V,h,w,C]`, `src_T_ref`, `ref_T_src` [B,T,N,4,4], and with the
+      cost-volume prompts `prompts_low [B,T,V,h,w]` (min-pooled to the matching grid) and
+      `transferred_low [B,T,N,h,w]`.
     """
     cfg = self.config
     dtype = _dtype(cfg.dtype)
@@ -172,6 +205,10 @@ class DriveMVS(nn.Module):
                        "(DINOv2's 14/16 resize and the H/16 token grid)")
     if num_refinement_steps and depth_range_mode == "batch" and not cfg.get("allow_refine", True):
       raise ValueError("refinement is disabled by the config")
+    if depth_range_mode not in DEPTH_RANGE_MODES:
+      raise ValueError(f"depth_range_mode must be one of {DEPTH_RANGE_MODES}, got "
+                       f"{depth_range_mode!r}")
+    release = self._form == "release"
 
     K = jnp.asarray(batch[batch_lib.K], jnp.float32).reshape(bt, v, 3, 3)
     cam_T_world = jnp.asarray(batch[batch_lib.CAM_T_WORLD], jnp.float32).reshape(bt, v, 4, 4)
@@ -220,9 +257,11 @@ class DriveMVS(nn.Module):
       world_T_cam = world_T_cam.reshape(bt, v, 4, 4)
     else:
       world_T_cam = cameras.invert_pose(cam_T_world)
-    # As MVSAnywhere: two float32 products, not one product and its inverse.
-    src_T_ref = src_T_world @ world_T_cam[:, :1]
-    ref_T_src = ref_T_world[:, None] @ world_T_cam[:, 1:]
+    # As MVSAnywhere: two float32 products, not one product and its inverse; the release form
+    # sums them in PyTorch's order, so that its prompt transfer is the release's bit for bit.
+    compose = cameras.compose_sequential if release else jnp.matmul
+    src_T_ref = compose(src_T_world, world_T_cam[:, :1])
+    ref_T_src = compose(ref_T_world[:, None], world_T_cam[:, 1:])
     K_match = cameras.scale_intrinsics(K, MATCHING_SCALE, MATCHING_SCALE)
     ref_invK = jnp.linalg.inv(K_match[:, 0])
     src_K = K_match[:, 1:]
@@ -250,6 +289,7 @@ class DriveMVS(nn.Module):
         cam_T_world=ref_T_world.reshape(b, t, 4, 4))
 
     # -------------------------------------------------------------------- depth range
+    range_rule = None
     if depth_range_mode == "batch":
       ranges = self._frame_ranges(batch, b, t)
       d_min, d_max = ranges[:, 0], ranges[:, 1]
@@ -258,11 +298,13 @@ class DriveMVS(nn.Module):
                                                        view_valid[:, 1:])
       ranges = (self._frame_ranges(batch, b, t) if batch_lib.DEPTH_RANGE in batch
                 else jnp.stack([d_min, d_max], -1))
-    else:
-      raise ValueError(f"depth_range_mode must be 'batch' or 'mvsanywhere', got "
-                       f"{depth_range_mode!r}")
-    if cfg.prompt_encoder.enabled:
-      # The prompts are encoded once, with the clip's range (not re-encoded per pass).
+    else:  # "release"
+      d_min, d_max, range_rule = depth_range.release_depth_range(
+          src_T_ref, K[:, 1, 0, 0], w, prompt[:, 0], transferred_prompt, t, view_valid[:, 1:])
+      ranges = jnp.stack([d_min, d_max], -1)
+    if cfg.prompt_encoder.enabled and not release:
+      # The prompts are encoded once, with the clip's range (not re-encoded per pass; the
+      # release form encodes them in each pass, with that pass's range).
       metric_tokens, metric_valid = self.prompt_encoder(prompt[:, 0], ranges, num_frames=t,
                                                         transferred=transferred_prompt)
 
@@ -320,10 +362,13 @@ class DriveMVS(nn.Module):
         "metric_dropped": drop_metric,
         "mono_dropped": drop_mono,
     }
-    if metric_valid is not None:
-      out["aux"]["metric_valid"] = unflat(metric_valid)
+    if "metric_valid" in final:
+      out["aux"]["metric_valid"] = unflat(final["metric_valid"])
     if transferred_prompt is not None:
       out["aux"]["transferred_prompt"] = unflat(transferred_prompt)
+    if range_rule is not None:
+      out["aux"]["depth_range_rule"] = {
+          k: (unflat(a) if k.endswith("_per_frame") else a) for k, a in range_rule.items()}
     if return_intermediates:
       out["aux"].update({
           "mono_feats": [(unflat(p), unflat(c)) for p, c in mono_feats],
@@ -331,6 +376,10 @@ class DriveMVS(nn.Module):
           "src_T_ref": unflat(src_T_ref),
           "ref_T_src": unflat(ref_T_src),
       })
+      if prompts_low is not None:
+        out["aux"]["prompts_low"] = unflat(prompts_low)
+      if transferred_low is not None:
+        out["aux"]["transferred_low"] = unflat(transferred_low)
     return out
 
   def _one_pass(self, carry: tuple[Array, Array], inputs: Mapping[str, Any], *, b: int, t: int,
@@ -348,6 +397,19 @@ class DriveMVS(nn.Module):
     unflat = lambda x: x.reshape((b, t) + x.shape[1:])
     feats, mono_feats = inputs["feats"], inputs["mono_feats"]
     dtype = _dtype(self.config.dtype)
+    metric_tokens, metric_valid = inputs["metric_tokens"], inputs["metric_valid"]
+    prompt_tokens_in = None
+    if self._form == "release":
+      # The release's `prompt_tokens_in` with this pass's range: the prompt encoder's input
+      # and the refiner's prompts.
+      transferred = inputs.get("transferred_prompt")
+      if transferred is None:  # the release's disable_prompt_transfer: an empty transfer
+        transferred = jnp.zeros_like(inputs["ref_prompt"])
+      prompt_tokens_in, union_valid = prompt_encoder_lib.release_prompt_channels(
+          inputs["ref_prompt"], transferred, jnp.stack([d_min, d_max], -1))
+      if self.config.prompt_encoder.enabled:
+        metric_tokens, metric_valid = self.prompt_encoder.encode(prompt_tokens_in, union_valid,
+                                                                 num_frames=t)
     cost, cv_aux = self.cost_volume(
         feats[:, 0], feats[:, 1:], inputs["ref_invK"], inputs["src_K"], inputs["src_T_ref"],
         inputs["ref_T_src"], inputs["view_valid"][:, 1:], d_min, d_max,
@@ -356,15 +418,19 @@ class DriveMVS(nn.Module):
     tokens, grid = self.patch_embed(cost.astype(dtype), mono_feats[PATCH_MONO_LAYERS[0]][0],
                                     mono_feats[PATCH_MONO_LAYERS[1]][0])
     outputs, tcc_aux = self.combiner(tokens, grid, [mono_feats[j] for j in FUSE_MONO_LAYERS],
-                                     inputs["metric_tokens"], inputs["metric_valid"],
-                                     num_frames=t)
+                                     metric_tokens, metric_valid, num_frames=t)
     heads, dec_aux = self.decoder(outputs, grid, temporal_ctx=inputs["temporal_ctx"])
     prelim_log_depth = refiner_aux = None
     if self._refiner_enabled:
       # Only s0 is refined; the preliminary s0 stays in the outputs (it is supervised too).
       prelim_logit = heads["depth_logits"][0].astype(jnp.float32)
-      refined, refiner_aux = self._refine(prelim_logit, dec_aux["path_1"], inputs, d_min, d_max,
-                                          t)
+      if prompt_tokens_in is not None:
+        # The release: values are channels 0, 2 and masks channels 1, 3 of the encoding.
+        prompt_logits, prompt_masks = prompt_tokens_in[..., 0::2], prompt_tokens_in[..., 1::2]
+      else:
+        prompt_logits, prompt_masks = self._paper_refiner_prompts(inputs, d_min, d_max)
+      refined, refiner_aux = self._refine(prelim_logit, dec_aux["path_1"], prompt_logits,
+                                          prompt_masks, t)
       heads = dict(heads, depth_logits=[refined] + list(heads["depth_logits"][1:]))
       prelim_log_depth = depth_bins.logits_to_log_depth(prelim_logit, d_min[:, None, None],
                                                         d_max[:, None, None])
@@ -386,37 +452,46 @@ class DriveMVS(nn.Module):
           "log_depth_scales": [unflat(x) for x in log_depths],
       })
       record.update({k: unflat(a) for k, a in tcc_aux.items()
-                     if k.startswith(("fuser_out/", "metric_ca/"))})
+                     if k.startswith(("fuser_out/", "metric_ca/", "prompt_fuser_out/",
+                                      "fused_tokens/"))})
+      # The head's full-resolution upsampled features are left out (memory).
+      record["decoder"] = {k: unflat(a) for k, a in dec_aux.items()
+                           if not k.startswith("output_convs_")}
       if "sky_logits" in heads:
         record["sky_logits"] = [unflat(x.astype(jnp.float32)) for x in heads["sky_logits"]]
+      if metric_tokens is not None:
+        record["metric_tokens"] = unflat(metric_tokens)
+        record["metric_valid"] = unflat(metric_valid)
+      if prompt_tokens_in is not None:
+        record["prompt_tokens_in"] = unflat(prompt_tokens_in)
     final = {"cost": cost, "cv_aux": {k: cv_aux[k] for k in
                                       ("depth_planes", "lowest_cost", "overall_mask")},
              "tokens": tokens, "heads": heads, "log_depths": log_depths, "d_min": d_min,
              "d_max": d_max}
+    if metric_valid is not None:
+      final["metric_valid"] = metric_valid
     if prelim_log_depth is not None:
       final["prelim_log_depth"] = prelim_log_depth
       if return_intermediates:
+        record["prelim_logit"] = unflat(prelim_logit)
         record["prelim_log_depth"] = unflat(prelim_log_depth)
         record["prompt_refiner"] = {k: unflat(a) for k, a in refiner_aux.items()}
     if refine:
-      carry = depth_range.refine_depth_range(jnp.exp(log_depths[0]), d_min, d_max)
+      new_min, new_max = depth_range.refine_depth_range(jnp.exp(log_depths[0]), d_min, d_max)
+      if self._form == "release":
+        # The release keeps one refined range per clip: min of the mins, max of the maxes.
+        new_min = jnp.repeat(jnp.min(new_min.reshape(b, t), axis=1), t)
+        new_max = jnp.repeat(jnp.max(new_max.reshape(b, t), axis=1), t)
+      carry = (new_min, new_max)
     return carry, (record, final)
 
-  def _refine(self, prelim_logit: Array, path_1: Array, inputs: Mapping[str, Any],
-              d_min: Array, d_max: Array, t: int):
-    """The prompt refiner on s0 (RELEASE.md §5.7), in the paper's inputs.
-
-    Args:
-      prelim_logit: [B*T,H,W] float32, the decoder's s0 logit.
-      path_1: [B*T,H/2,W/2,F] the decoder's finest fusion features.
-      inputs: pass inputs with `ref_prompt` [B*T,H,W] and `transferred_prompt` ([B*T,H,W] or
-        None) in metres, 0 = none.
-      d_min, d_max: [B*T] this pass's range: prompts become logits with the mapping the
-        decoder's logits use, so the refiner's residuals live in the prediction's space.
-
-    Returns:
-      (refined [B*T,H,W], the refiner's aux).
-    """
+  @staticmethod
+  def _paper_refiner_prompts(inputs: Mapping[str, Any], d_min: Array, d_max: Array
+                             ) -> tuple[Array, Array]:
+    """The paper form's refiner prompts: (logits, masks) [B*T,H,W,2] of the reference and
+    transferred prompts (`ref_prompt`, `transferred_prompt` of `inputs`, metres, 0 = none)
+    with `depth_bins.depth_to_logit` and this pass's range [B*T], the mapping the decoder's
+    logits use, so the refiner's residuals live in the prediction's space."""
     ref_prompt = inputs["ref_prompt"]
     transferred = inputs.get("transferred_prompt")
     if transferred is None:
@@ -426,7 +501,23 @@ class DriveMVS(nn.Module):
     prompts = jnp.where(masks, prompts, 0.0)
     logits = depth_bins.depth_to_logit(prompts, d_min[:, None, None, None],
                                        d_max[:, None, None, None])
-    args = (prelim_logit, path_1.astype(jnp.float32), logits, masks.astype(jnp.float32))
+    return logits, masks.astype(jnp.float32)
+
+  def _refine(self, prelim_logit: Array, path_1: Array, prompt_logits: Array,
+              prompt_masks: Array, t: int):
+    """The prompt refiner on s0 (RELEASE.md §5.7).
+
+    Args:
+      prelim_logit: [B*T,H,W] float32, the decoder's s0 logit.
+      path_1: [B*T,H/2,W/2,F] the decoder's finest fusion features.
+      prompt_logits, prompt_masks: [B*T,H,W,2] (reference, transferred) prompts in the
+        logit space of the prediction and their 0/1 validity.
+
+    Returns:
+      (refined [B*T,H,W], the refiner's aux).
+    """
+    args = (prelim_logit, path_1.astype(jnp.float32), prompt_logits.astype(jnp.float32),
+            prompt_masks.astype(jnp.float32))
     if "decoder" in self._remat:
       # Full-resolution activations like the decoder's heads: one frame at a time.
       return layers.call_per_frame_remat(self.prompt_refiner, args, t,

@@ -13,6 +13,16 @@
 * `tiny`: DriveMVS at CPU size (narrow 12-layer ViT, 32 planes) for CI training and the demo.
 * `test`: `tiny` with 6-block ViTs (mono layers 0..5, fusion/outputs after blocks 2..5) and 16
   planes: the same code paths at a fraction of the compile time, for unit tests.
+* `release`: the authors' DriveMVS release (`model.form="release"`, RELEASE.md §4) at the real
+  ViT-B widths: cost volume with the prompt hint MLP (no PACV), the release prompt encoder
+  (`SparsePromptPatchEmbed`, stages 64..512) feeding additive prompt fusers in the plain CV
+  ViT (no TCC refinements), the DPT head with x2 heads and Video-Depth-Anything's temporal
+  modules (no motion embedding), the output-space prompt refiner (hidden 64), source
+  prompts transferred into the reference view, no modality dropout.
+* `release_vectors`: `release` at the reduced widths of the release vectors (vectors README
+  R.3: ViT 40 / 4 heads, DPT 32 / [16, 24, 32, 32], prompt stages [16, 24, 32, 48], refiner
+  hidden 32, 32 planes).
+* `release_tiny`: `release` at `tiny`'s widths (refiner hidden 8), for CPU training.
 
 `model_config(variant, **overrides)` returns an ml_collections ConfigDict; `configs/*.py` embed
 it as `config.model`, and ablations flip single switches (`cost_volume.pacv`,
@@ -24,7 +34,13 @@ from __future__ import annotations
 
 import ml_collections
 
-VARIANTS = ("full", "mvsanywhere", "vectors", "vectors_drivemvs", "tiny", "test")
+VARIANTS = ("full", "mvsanywhere", "vectors", "vectors_drivemvs", "tiny", "test", "release",
+            "release_vectors", "release_tiny")
+# `model.form`: how the parts are wired (models/drivemvs.py). "paper": the paper's DriveMVS
+# (prompts encoded once with the clip's range, the refiner's prompts as `depth_to_logit`);
+# "release": the authors' release (RELEASE §4: the release's prompt encoding with each pass's
+# range feeds the prompt encoder and the refiner). No key = "paper".
+FORMS = ("paper", "release")
 # `remat` entries: the matching encoder (whole); the mono ViT's blocks; the TCC's blocks and
 # refine/cross attentions; the prompt encoder's conv blocks; the DPT decoder's temporal layers,
 # fusion blocks and heads.
@@ -43,6 +59,7 @@ def _base(embed_dim: int, heads: int, planes: int, dpt_features: int,
   # instead of kept, ~1/3 more train-step compute for a fraction of the memory. The cost
   # volume has its own per-plane switch (`cost_volume.remat`).
   c.remat = ()
+  c.form = "paper"                  # FORMS
   c.num_planes = planes
   # Source prompts transferred into the reference view (geometry/prompt_transfer.py) as two
   # more prompt-encoder channels and two more PACV absolute inputs per source. Off for
@@ -68,8 +85,7 @@ def _base(embed_dim: int, heads: int, planes: int, dpt_features: int,
       # Prompt tokens also added to the CV stream after each fuser, masked (models/combiner.py:
       # "none" or the release's "additive"; params `prompt_fusers_{m}`; no key = "none").
       prompt_fusion="none"))
-  # style: "paper" or "release" (models/prompt_encoder.py; no key = "paper"); drivemvs.py
-  # does not read it yet.
+  # style: "paper" or "release" (models/prompt_encoder.py; no key = "paper").
   c.prompt_encoder = ml_collections.ConfigDict(dict(enabled=True,
                                                     stage_channels=(32, 64, 128, 256),
                                                     style="paper"))
@@ -101,6 +117,30 @@ def _mvsanywhere_switches(c: ml_collections.ConfigDict) -> ml_collections.Config
   return c
 
 
+def _release_switches(c: ml_collections.ConfigDict, prompt_stages: tuple[int, ...],
+                      refiner_hidden: int) -> ml_collections.ConfigDict:
+  """The release's form and parts (RELEASE §4-§5) on a `_base` config."""
+  c.form = "release"
+  c.transfer_source_prompts = True
+  c.cost_volume.pacv = False
+  c.cost_volume.hints = True
+  c.combiner.mono_refine = False
+  c.combiner.metric = False
+  c.combiner.prompt_fusion = "additive"
+  c.prompt_encoder.enabled = True
+  c.prompt_encoder.style = "release"
+  c.prompt_encoder.stage_channels = prompt_stages
+  c.decoder.temporal = True
+  c.decoder.motion = False  # VDA's temporal modules, without our motion embedding
+  c.decoder.temporal_heads = 8
+  c.decoder.head_scales = "release"
+  c.prompt_refiner.enabled = True
+  c.prompt_refiner.hidden = refiner_hidden
+  c.modality_dropout.metric = 0.0
+  c.modality_dropout.mono = 0.0
+  return c
+
+
 def model_config(variant: str = "full", **overrides) -> ml_collections.ConfigDict:
   """The model config of a variant; keyword overrides replace top-level fields."""
   if variant == "full":
@@ -127,6 +167,15 @@ def model_config(variant: str = "full", **overrides) -> ml_collections.ConfigDic
     c.combiner.output_blocks = (2, 3, 4, 5)
     c.combiner.spatial_radius = 2
     c.decoder.temporal_heads = 4
+  elif variant == "release":
+    c = _release_switches(_base(768, 12, 64, 128, (96, 192, 384, 768), (128, 256), (96, 192)),
+                          (64, 128, 256, 512), 64)
+  elif variant == "release_vectors":
+    c = _release_switches(_base(40, 4, 32, 32, (16, 24, 32, 32), (24, 32), (16, 24)),
+                          (16, 24, 32, 48), 32)
+  elif variant == "release_tiny":
+    c = _release_switches(_base(96, 4, 32, 32, (32, 48, 64, 96), (32, 48), (24, 32)),
+                          (16, 32, 48, 64), 8)
   else:
     raise ValueError(f"unknown model variant {variant!r}; expected one of {VARIANTS}")
   c.update(overrides)

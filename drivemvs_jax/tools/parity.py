@@ -3,6 +3,7 @@
     python -m drivemvs_jax.tools.parity tests/data/*_public.safetensors
     python -m drivemvs_jax.tools.parity tests/data/full_model_public.safetensors --as drivemvs \
         --prompts random
+    python -m drivemvs_jax.tools.parity tests/data/release_full_model*_public.safetensors
 
 For each vector file (layout: /work/shared/vectors/README.md) the header metadata names the
 set (`dinov2`, `dpt_head`, `matching_encoder`, `cost_volume`, `full_model`) and the reduced
@@ -11,6 +12,11 @@ never assumed. The tool converts `params/` with the project's converters, runs t
 Flax component on `inputs/`, and prints one table per file: for every output and intermediate
 the max abs error, the max rel error (over elements with |ref| >= 1e-3 max|ref|), the
 tolerance (README §7) and PASS / FAIL. The exit status is 0 only if every row passes.
+
+The DriveMVS release's full-model files (metadata `release`; sets `full_model`,
+`full_model_modes`, `full_model_n2`, whose weights are in the file their `params_file` names)
+run through the release form (`model.form="release"`) at the file's widths, in every prompt
+mode the file holds, with the vectors README R.10 tolerances (`tools/parity_release.py`).
 
 `--as drivemvs` runs a full-model file through DriveMVS with every DriveMVS branch switched on
 (`variants.model_config("vectors_drivemvs")`: PACV, prompt encoder, TCC refinements, temporal
@@ -679,6 +685,12 @@ def file_checks(path: Any, *, as_drivemvs: bool = False, prompts: str = "none"
                 ) -> tuple[str, list[Check]]:
   """(title, checks) for one vector file."""
   vf = common.load_vector_file(path)
+  from drivemvs_jax.tools import parity_release  # pylint: disable=g-import-not-at-top
+  if parity_release.is_release_file(vf):
+    title, checks = parity_release.file_checks(path, vf)
+    if as_drivemvs:
+      title += "\n   (--as drivemvs applies to MVSAnywhere full_model files only)"
+    return title, checks
   name = vector_set(vf, path)
   title = (f"== {path}: set={name} variant={vf.metadata.get('variant')} "
            f"seed={vf.metadata.get('seed')} build={vf.metadata.get('build')}")

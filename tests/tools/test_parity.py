@@ -10,13 +10,29 @@ from safetensors.numpy import load_file, save_file
 from drivemvs_jax.tools import parity
 
 DATA = pathlib.Path(__file__).resolve().parents[1] / "data"
-PUBLIC = sorted(DATA.glob("*_public.safetensors"))
+# The MVSAnywhere sets; the DriveMVS release's (`release_*`) are run in
+# tests/models/test_release_full_model.py (the full-model and range sets through this tool).
+PUBLIC = sorted(p for p in DATA.glob("*_public.safetensors")
+                if not p.name.startswith("release_"))
+RELEASE = sorted(DATA.glob("release_*_public.safetensors"))
 
 
 def test_public_files_cover_every_set():
   from drivemvs_jax.convert import common  # pylint: disable=g-import-not-at-top
   assert sorted(common.load_vector_file(p).metadata["set"] for p in PUBLIC) == sorted(
       parity.SETS)
+
+
+def test_every_release_set_is_run_by_the_tool_or_named_with_its_test():
+  from drivemvs_jax.convert import common  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.tools import parity_release  # pylint: disable=g-import-not-at-top
+  sets = {common.load_vector_file(p).metadata["set"] for p in RELEASE}
+  tool = set(parity_release.SAMPLE_SETS) | {parity_release.DEPTH_RANGE_SET,
+                                            parity_release.WEIGHTS_SET}
+  assert sets == tool | set(parity_release.COMPONENT_TESTS)
+  root = DATA.parents[1]
+  for test in parity_release.COMPONENT_TESTS.values():
+    assert (root / test).is_file(), test
 
 
 def test_tool_passes_on_every_public_file(capsys):
