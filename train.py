@@ -4,6 +4,8 @@ Kept short on purpose: the loop is `drivemvs_jax.train.loop.train_and_evaluate`.
 config field from the command line (`--config.train.num_steps=100`); running again with the
 same `--workdir` resumes from its latest checkpoint. Multi-host: set JAX_COORDINATOR_ADDRESS,
 JAX_NUM_PROCESSES and JAX_PROCESS_ID (or launch under SLURM/MPI/TPU), same command everywhere.
+A config field that does not exist, or data that cannot be read, prints one line naming it (no
+traceback) and exits with status 2.
 """
 
 import logging
@@ -13,6 +15,8 @@ from absl import flags
 from absl import logging as absl_logging
 from ml_collections import config_flags
 
+from drivemvs_jax import cli
+from drivemvs_jax.data import sources
 from drivemvs_jax.train import loop
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file.",
@@ -27,8 +31,14 @@ def main(argv):
   # Our progress at INFO; library chatter (Orbax logs every save at INFO) at WARNING.
   absl_logging.set_verbosity(absl_logging.WARNING)
   logging.getLogger("drivemvs_jax").setLevel(logging.INFO)
-  loop.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
+  try:
+    loop.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
+  except sources.DataError as e:
+    # The user's data (or where the config looks for it; clip folders' ClipFormatError too):
+    # the message names the file or the flag to set, a traceback would only bury it.
+    cli.usage_error("train.py", e)
 
 
 if __name__ == "__main__":
-  app.run(main)
+  # A misspelt `--config.a.b=v` fails inside absl's flag parsing, before main.
+  app.run(main, flags_parser=cli.config_flags_parser("train.py"))

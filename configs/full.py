@@ -57,5 +57,7 @@ def get_config(arg=None):
     for name in PAPER_SOURCES:
       source = data_config.source_config(name, weight=1.0, prompt="synthesize")
       source.root = config.get_ref("data_root") + f"/{name}"
+      source.root_hint = ("set --config.data_root to the folder holding "
+                          + ", ".join(f"{n}/" for n in PAPER_SOURCES))
       config.data.sources[name] = source
   return config

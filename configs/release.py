@@ -82,6 +82,8 @@ def get_config(arg=None):
       for name in RELEASE_SOURCES:
         source = data_config.source_config(name, weight=1.0, prompt="synthesize")
         source.root = config.get_ref("data_root") + f"/{name}"
+        source.root_hint = ("set --config.data_root to the folder holding "
+                            + ", ".join(f"{n}/" for n in RELEASE_SOURCES))
         config.data.sources[name] = source
   elif args.size == "tiny":
     # configs/tiny.py with the release's model: the same data, schedules and budget.

@@ -15,7 +15,7 @@ Each batch then goes through, per prompt mode of `eval.prompt_mode` (RELEASE.md 
      four modes one after the other and reports one row per mode;
   2. the depth range of each clip, recomputed from the batch as the mode left it with the rule
      `eval.depth_range` (`drivemvs_jax.data.depth_ranges`: auto, prompt, heuristic, gt, fixed,
-     mvsanywhere); frames.csv logs the range and the rule actually used per clip;
+     mvsanywhere, release); frames.csv logs the range and the rule actually used per clip;
   3. the suite's own prompt change (`blind`: mode src_only on top, range re-derived;
      `noprompt`: mode none on top, range kept);
   4. every predictor; `*_np` metrics exclude GT pixels within `eval.np_radius` px of a valid
@@ -88,8 +88,8 @@ Outputs in `out_dir`
   `"0.25"`, ... (occlusion ratio).
 * `frames.csv`: one row per (suite, setting, predictor, prompt mode, frame): source, scene,
   frame id, t, clip, condition, `d_min`, `d_max` and `range_rule` (the clip's depth range and
-  the rule actually used: prompt / heuristic / gt / fixed; NaN and 'mvsanywhere' for a model
-  that computes its own range), the per-image metrics and their `*_np` twins.
+  the rule actually used: prompt / heuristic / gt / fixed; NaN and 'mvsanywhere' or 'release'
+  for a model that computes its own range), the per-image metrics and their `*_np` twins.
 * `pictures/<suite>[/<setting>]/<scene>_<frame>.png`: image | prompt overlay | GT on top, then
   per predictor: depth | relative-error map | numbers; fixed colour scales
   (`drivemvs_jax.visualize`: inverse depth on 1-80 m, error 0-25 %).
@@ -101,7 +101,9 @@ Config keys (`config.eval`, defaults in `default_eval_config`)
 suites, batch_size, max_frames (0 = all; rounded up to whole batches), num_pictures,
 prompt_mode ('both' | 'cur_only' | 'src_only' | 'none' | 'all'), depth_range ('auto':
 prompts when the clip has any, else the pose heuristic | 'prompt' | 'heuristic' | 'gt' | 'fixed'
-| 'mvsanywhere': the model's in-graph pose heuristic; `drivemvs_jax.data.depth_ranges`),
+| 'mvsanywhere': the model's in-graph pose heuristic | 'release': the model's in-graph release
+rule, the release's own per-clip 0.002/0.998 quantiles of the reference and transferred prompts;
+`drivemvs_jax.data.depth_ranges`),
 np_radius (2 px), tae_release_tolerance (0.25), num_refinement_steps, output_keys, tae, seed,
 sweep_base, beams_sweep, occlusion_sweep, synthetic.{num_sequences, num_frames, render_hw,
 beams, gt ('dense' | 'lidar64')}, clips_dir, clips_beams, clips_prompt, clips_gt,
@@ -182,15 +184,15 @@ def make_eval_step(model, config: ml_collections.ConfigDict | None = None
                    ) -> Callable[[Any, Arrays], dict[str, Any]]:
   """A jitted `(variables, arrays) -> outputs` running `model.apply(variables, arrays, train=False)`.
 
-  `config.eval.depth_range == 'mvsanywhere'` passes `depth_range_mode='mvsanywhere'` and
-  `config.eval.num_refinement_steps > 0` passes `num_refinement_steps` to the model; otherwise
-  only `train=False` is passed. The outputs are the model's entries named in
+  `config.eval.depth_range` 'mvsanywhere' or 'release' (`depth_ranges.MODEL_RANGE_RULES`) is
+  passed as `depth_range_mode` and `config.eval.num_refinement_steps > 0` as
+  `num_refinement_steps` to the model; otherwise only `train=False` is passed. The outputs are the model's entries named in
   `config.eval.output_keys` (default `('depth',)`): fewer device-to-host copies, no `aux`.
   """
   ecfg = eval_config(config)
   kwargs: dict[str, Any] = {}
-  if ecfg.depth_range == "mvsanywhere":
-    kwargs["depth_range_mode"] = "mvsanywhere"
+  if ecfg.depth_range in depth_ranges.MODEL_RANGE_RULES:
+    kwargs["depth_range_mode"] = ecfg.depth_range
   if int(ecfg.num_refinement_steps) > 0:
     kwargs["num_refinement_steps"] = int(ecfg.num_refinement_steps)
   keys = tuple(ecfg.output_keys) or ("depth",)
@@ -211,8 +213,9 @@ class ModelPredictor:
   Only the model inputs of the batch contract (`batch.REQUIRED_KEYS`) go to the device, never
   the ground truth. A batch smaller than the first one seen (the eval split's last batch) is
   padded by repeating its last element, so the step compiles once, and the outputs trimmed.
-  `uses_batch_range` is False when the model computes its own range (`eval.depth_range =
-  'mvsanywhere'`): frames.csv then logs no range for it.
+  `uses_batch_range` is False when the model computes its own range (`eval.depth_range`
+  'mvsanywhere' or 'release', then `model_range_rule`): frames.csv then logs no range for it,
+  and that rule.
   """
 
   def __init__(self, model, variables, config: ml_collections.ConfigDict | None = None,
@@ -220,7 +223,9 @@ class ModelPredictor:
     self.model = model
     self.variables = variables
     self.name = name
-    self.uses_batch_range = eval_config(config).depth_range != "mvsanywhere"
+    rule = eval_config(config).depth_range
+    self.model_range_rule = rule if rule in depth_ranges.MODEL_RANGE_RULES else None
+    self.uses_batch_range = self.model_range_rule is None
     self._step = make_eval_step(model, config)
     self._batch_size: int | None = None
 
@@ -297,8 +302,8 @@ def default_eval_config() -> ml_collections.ConfigDict:
   c.max_frames = 0
   c.num_pictures = 4
   c.prompt_mode = "both"            # 'both' | 'cur_only' | 'src_only' | 'none' | 'all'
-  # 'auto' | 'prompt' | 'heuristic' | 'gt' | 'fixed' | 'mvsanywhere' (data/depth_ranges.py);
-  # with prompts present 'auto' is 'prompt'.
+  # 'auto' | 'prompt' | 'heuristic' | 'gt' | 'fixed' | 'mvsanywhere' | 'release'
+  # (data/depth_ranges.py); with prompts present 'auto' is 'prompt', in both model forms.
   c.depth_range = "auto"
   c.np_radius = metrics_lib.NEAR_PROMPT_RADIUS
   c.num_refinement_steps = 0
@@ -924,7 +929,8 @@ def evaluate_setting(predictors: Mapping[str, Predictor], setting: Setting,
         rows = [dict(r, predictor=name, prompt_mode=mode,
                      d_min=float(ranges[j // t_size, 0]) if own_range else float("nan"),
                      d_max=float(ranges[j // t_size, 1]) if own_range else float("nan"),
-                     range_rule=used[j // t_size] if own_range else "mvsanywhere")
+                     range_rule=(used[j // t_size] if own_range
+                                 else getattr(predictor, "model_range_rule", None) or rule))
                 for j, r in enumerate(base_rows)]
         accs[mode][name].add(m, rows)
         csv_acc.add(m, rows)

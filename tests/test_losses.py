@@ -482,3 +482,133 @@ def test_prelim_term_supervises_the_pre_refiner_s0_on_the_s0_trimmed_mask():
   want = np.where(selected, 0.37 * np.sign(prelim - log_gt) / selected.sum(), 0.0)
   np.testing.assert_allclose(np.asarray(grads["prelim_log_depth"]), want, rtol=1e-5,
                              atol=1e-9)
+
+
+# Distinct weights: any swap (alpha <-> beta, grad <-> normals, ...) or a dropped factor changes
+# the total by far more than the float32 rounding of the terms.
+DISTINCT_WEIGHTS = {"alpha": 0.7, "beta": 1.9, "depth_weight": 1.3, "grad_weight": 0.45,
+                    "normals_weight": 2.2, "sky_weight": 0.15, "prelim_weight": 0.6}
+
+
+def _ref_temporal(pred, gt, valid, threshold=0.05):
+  """VDA's signed TGM in float64: |dp - dg| where both frames are valid and |dg| is below
+  threshold x (max - min) of frame t+1's valid GT, pooled over the batch."""
+  dp, dg = np.diff(pred, axis=1), np.diff(np.where(valid, gt, 0.0), axis=1)
+  pair = valid[:, 1:] & valid[:, :-1]
+  nxt = np.where(valid, gt, np.nan)[:, 1:]
+  g_range = np.nanmax(nxt, axis=(-2, -1)) - np.nanmin(nxt, axis=(-2, -1))
+  keep = pair & (np.abs(dg) < threshold * g_range[..., None, None])
+  assert keep.sum() > 0
+  return np.abs(dp - dg)[keep].mean()
+
+
+def _ref_terms(pred, log_s1, prelim, sky_logits, batch):
+  """Every term of `total_loss` recomputed in float64 numpy from its definition (dense GT with
+  a few holes: no image is sparse, so the depth and prelim terms are untrimmed means)."""
+  gt = np.asarray(batch["depth"], np.float64)
+  valid = gt > 0
+  assert np.all(valid.mean(axis=(-2, -1)) > 0.5)  # no density trimming, all normals dense
+  log_gt = np.log(np.where(valid, gt, 1.0))
+  up = np.repeat(np.repeat(log_s1, H // log_s1.shape[-2], -2), W // log_s1.shape[-1], -1)
+  depth = np.abs(log_gt - np.log(pred))[valid].mean() + 0.5 * np.abs(log_gt - up)[valid].mean()
+  grad = ref_gradient_loss(pred, np.where(valid, gt, np.nan))
+  invK = np.linalg.inv(np.asarray(batch["K"], np.float64)[:, :, 0])
+  cos_err = []
+  for i in np.ndindex(gt.shape[:2]):
+    n_pred = ref_normals(pred[i], invK[i])
+    n_gt = ref_normals(np.where(valid[i], gt[i], np.nan), invK[i])
+    sel = np.isfinite(n_gt).all(-1)
+    cos_err.append((0.5 * (1 - np.sum(n_pred * n_gt, -1)))[sel])
+  normals = np.concatenate(cos_err).mean()
+  temporal = _ref_temporal(np.log(pred), log_gt, valid)
+  target = np.asarray(batch["sky"], np.float64)
+  x = sky_logits
+  sky = np.mean(np.maximum(x, 0) - x * target + np.log1p(np.exp(-np.abs(x))))
+  prelim_term = np.abs(log_gt - prelim)[valid].mean()
+  return {"depth": depth, "grad": grad, "normals": normals, "temporal": temporal, "sky": sky,
+          "prelim": prelim_term}
+
+
+def _distinct_weight_case(seed):
+  batch = make_batch(seed=seed)
+  scene, mask = rand_scene(seed, shape=(B, T, H, W), invalid=0.03)
+  rng = np.random.default_rng(seed + 1)
+  # Slowly changing frames (the TGM keeps |d log gt| < 0.05 x the frame's log range, ~0.045):
+  # 1 % drift per frame plus per-pixel jitter, so some pixels are kept and some are not.
+  drift = (1.0 + 0.01 * np.arange(T))[None, :, None, None]
+  gt = scene[:, :1] * drift * np.exp(rng.normal(0, 0.03, scene.shape)) * mask
+  batch["depth"] = jnp.asarray(gt, jnp.float32)
+  gt = np.asarray(batch["depth"], np.float64)
+  # Positive predictions everywhere (also on GT holes); float32, then float64 for the reference.
+  pred = (np.where(gt > 0, gt, 9.0) * rng.uniform(0.85, 1.15, gt.shape)).astype(np.float32)
+  log_s1 = np.log(pred[..., ::4, ::4] * rng.uniform(0.9, 1.1, (B, T, H // 4, W // 4))
+                  ).astype(np.float32)
+  prelim = (np.log(np.where(gt > 0, gt, 9.0)) + rng.normal(0, 0.2, gt.shape)).astype(np.float32)
+  sky_logits = rng.normal(0, 2.0, gt.shape).astype(np.float32)
+  outputs = {"depth": jnp.asarray(pred),
+             "log_depth_scales": [jnp.log(jnp.asarray(pred)), jnp.asarray(log_s1)],
+             "sky_logits": [jnp.asarray(sky_logits)],
+             "prelim_log_depth": jnp.asarray(prelim)}
+  ref = _ref_terms(pred.astype(np.float64), log_s1.astype(np.float64),
+                   prelim.astype(np.float64), sky_logits.astype(np.float64), batch)
+  return batch, outputs, ref
+
+
+def test_total_loss_weights_every_term_by_its_own_weight():
+  """alpha (dw depth + gw grad + nw normals) + beta temporal + sky_weight sky
+  + alpha dw prelim_weight prelim, with every weight different and every term recomputed
+  independently in float64 (numpy references of this module, not the JAX term functions)."""
+  seed = 31
+  print(f"seed {seed}")
+  cfg = losses.default_loss_config()
+  cfg.update(DISTINCT_WEIGHTS)
+  batch, outputs, ref = _distinct_weight_case(seed)
+  loss, terms = jax.jit(lambda o, b: losses.total_loss(o, b, cfg))(outputs, batch)
+  # The terms themselves (float32 against float64; measured <= 8e-7 relative).
+  for name, value in ref.items():
+    assert value > 1e-3, name
+    np.testing.assert_allclose(float(terms[name]), value, rtol=1e-4, err_msg=name)
+  w = DISTINCT_WEIGHTS
+  spatial = (w["depth_weight"] * ref["depth"] + w["grad_weight"] * ref["grad"]
+             + w["normals_weight"] * ref["normals"]
+             + w["depth_weight"] * w["prelim_weight"] * ref["prelim"])
+  want = w["alpha"] * spatial + w["beta"] * ref["temporal"] + w["sky_weight"] * ref["sky"]
+  np.testing.assert_allclose(float(loss), want, rtol=1e-5)
+  np.testing.assert_allclose(float(terms["loss"]), want, rtol=1e-5)
+  # The wiring mistakes this test exists for move the total far outside that tolerance.
+  wrong = {
+      "alpha<->beta": w["beta"] * spatial + w["alpha"] * ref["temporal"]
+                      + w["sky_weight"] * ref["sky"],
+      "no alpha": spatial + w["beta"] * ref["temporal"] + w["sky_weight"] * ref["sky"],
+      "grad<->normals": want + w["alpha"] * (w["grad_weight"] - w["normals_weight"])
+                        * (ref["normals"] - ref["grad"]),
+      "prelim without depth_weight": want - w["alpha"] * (w["depth_weight"] - 1)
+                                     * w["prelim_weight"] * ref["prelim"],
+      "no sky_weight": want + (1 - w["sky_weight"]) * ref["sky"],
+  }
+  for what, value in wrong.items():
+    assert abs(value - want) > 1e-3 * want, what
+
+
+def test_default_temporal_term_is_the_tgm_of_log_depth():
+  """`total_loss` with the default config: the temporal term is `temporal_gradient_loss` on
+  log depth (prediction everywhere, GT on its valid pixels) with the relative 0.05 threshold,
+  and equals an independent float64 TGM of log depth; metres or inverse depth differ."""
+  seed = 32
+  print(f"seed {seed}")
+  cfg = losses.default_loss_config()
+  assert cfg.temporal_space == "log_depth" and cfg.temporal_variant == "default"
+  batch, outputs, ref = _distinct_weight_case(seed)
+  _, terms = jax.jit(losses.total_loss)(outputs, batch)
+  got = float(terms["temporal"])
+  gt = np.asarray(batch["depth"])
+  valid = gt > 0
+  pred = np.asarray(outputs["depth"])
+  direct = float(temporal_gradient_loss(np.log(pred), np.log(np.where(valid, gt, 1.0)), valid))
+  np.testing.assert_allclose(got, direct, rtol=1e-6)
+  np.testing.assert_allclose(got, ref["temporal"], rtol=1e-4)  # measured 2e-7
+  metres = float(temporal_gradient_loss(pred, gt, valid))
+  inverse = float(temporal_gradient_loss(1.0 / pred, np.where(valid, 1.0 / np.where(valid, gt, 1),
+                                                              0.0), valid))
+  for other in (metres, inverse):
+    assert abs(other - got) > 0.1 * got, (got, metres, inverse)

@@ -6,6 +6,8 @@
         --config configs/full.py --out weights/dav2_b
     python -m drivemvs_jax.convert --kind drivemvs_release --input drivemvs.ckpt \
         --config configs/release.py --out weights/release
+    python -m drivemvs_jax.convert --kind video_depth_anything \
+        --input video_depth_anything_vitb.pth --config configs/release.py --out weights/vda_b
 
 Kinds (see `convert/mvsanywhere.py`):
 * `mvsanywhere`: a whole MVSAnywhere DepthModel; DriveMVS's own branches keep their
@@ -17,6 +19,15 @@ Kinds (see `convert/mvsanywhere.py`):
   whose `state_dict` holds the vectors README R.8 keys, or the same keys in a .safetensors /
   .npz) into the release form (`model.form="release"`, `configs/release.py`); every model
   variable must come from the file (`convert/release.py::convert_release`).
+* `video_depth_anything`: the four motion modules of a Video-Depth-Anything checkpoint
+  (`head.motion_modules.{0..3}.*`, REFERENCE §15.2) -> the decoder's temporal layers
+  `decoder/temporal_{0..3}` of either form, as the release initialises its temporal head
+  (`convert/release.py::convert_vda_motion_modules`): `proj_out` zeroed again, so each layer
+  starts as the identity (`--keep_proj_out` keeps VDA's); the paper form's motion embedding
+  and every other parameter keep their fresh initialisation, VDA's encoder and head are
+  skipped (named in the report). The model needs temporal layers (`model.decoder.temporal`)
+  with VDA's 8 heads and the checkpoint's channel widths (`video_depth_anything_vitb.pth`:
+  configs/full.py, configs/release.py).
 Everything the file does not provide keeps the values of a fresh initialisation of the model
 (seed `--seed`). The model comes from `--config` (a `configs/*.py` whose `get_config()` has a
 `model` field; `FILE:arg` passes `arg`) or from `--variant`.
@@ -47,10 +58,13 @@ from drivemvs_jax.convert import release as convert_release
 from drivemvs_jax.models import drivemvs
 from drivemvs_jax.models import variants
 
-KINDS = ("mvsanywhere", "depth_anything_v2", "dinov2", "resnet18", "drivemvs_release")
+KINDS = ("mvsanywhere", "depth_anything_v2", "dinov2", "resnet18", "drivemvs_release",
+         "video_depth_anything")
 # --variant default per kind (without --config).
 DEFAULT_VARIANT = {"mvsanywhere": "mvsanywhere", "drivemvs_release": "release"}
 REPORT_FILE = "conversion_report.txt"
+VDA_HEADS = 8  # attention heads of every VDA motion module (REFERENCE §15.2)
+PROG = "python -m drivemvs_jax.convert"
 
 
 def load_model_config(config: str | None, variant: str | None) -> ml_collections.ConfigDict:
@@ -100,11 +114,57 @@ def template_variables(model_config: ml_collections.ConfigDict, seed: int = 0,
   return common.unflatten_tree(flat)
 
 
+def _zero_views(shapes: Any) -> Any:
+  """Read-only zero arrays of the template's shapes that take no memory (checks only)."""
+  return jax.tree.map(lambda s: np.broadcast_to(np.zeros((), s.dtype), s.shape), shapes)
+
+
+def check_vda_model(model_config: ml_collections.ConfigDict) -> None:
+  """ValueError naming the key unless the model has temporal layers VDA's modules fit."""
+  dcfg = model_config.decoder
+  if not dcfg.get("temporal", False):
+    raise ValueError("--kind video_depth_anything: the model config has "
+                     "model.decoder.temporal=False (no temporal layers to fill); expected a "
+                     "config with temporal layers (configs/release.py, configs/full.py, "
+                     "configs/tiny.py)")
+  heads = dcfg.get("temporal_heads", VDA_HEADS)
+  if heads != VDA_HEADS:
+    raise ValueError(f"--kind video_depth_anything: model.decoder.temporal_heads={heads}; "
+                     f"expected {VDA_HEADS}, the heads of Video-Depth-Anything's motion "
+                     "modules")
+
+
+def convert_vda(state_dict: Mapping[str, np.ndarray], template: Mapping[str, Any], *,
+                keep_proj_out: bool = False
+                ) -> tuple[dict[str, Any], convert_mvsa.ModelConversionReport]:
+  """A Video-Depth-Anything checkpoint into `template`'s temporal layers.
+
+  Every other leaf keeps its template value: `report.new` the paper form's motion embeddings
+  (`decoder/temporal_{i}/motion`), `report.kept` the rest.
+  """
+  if not any(k.startswith(convert_release.VDA_MOTION_PREFIX) for k in state_dict):
+    raise ValueError(f"--kind video_depth_anything: the checkpoint has no "
+                     f"'{convert_release.VDA_MOTION_PREFIX}*' tensors; expected a "
+                     "Video-Depth-Anything checkpoint (video_depth_anything_vit{s,b,l}.pth)")
+  variables, report = convert_release.convert_vda_motion_modules(
+      state_dict, template=template, zero_proj_out=not keep_proj_out)
+  motion = re.compile(convert_release.vda_motion_pattern())
+  new = [p for p in report.missing if motion.fullmatch(p)]
+  kept = [p for p in report.missing if not motion.fullmatch(p)]
+  return variables, convert_mvsa.ModelConversionReport(
+      used=report.used, unused=report.unused, skipped=report.skipped, missing=report.missing,
+      new=new, kept=kept)
+
+
 def convert_state_dict(kind: str, state_dict: Mapping[str, np.ndarray],
                        model_config: ml_collections.ConfigDict, *, seed: int = 0,
-                       dinov2_targets: Sequence[str] = ("mono_encoder", "combiner")
+                       dinov2_targets: Sequence[str] = ("mono_encoder", "combiner"),
+                       keep_proj_out: bool = False
                        ) -> tuple[dict[str, Any], convert_mvsa.ModelConversionReport]:
-  """(DriveMVS variables {params, batch_stats} as numpy, report) for one checkpoint."""
+  """(DriveMVS variables {params, batch_stats} as numpy, report) for one checkpoint.
+
+  keep_proj_out: `video_depth_anything` only: keep VDA's `proj_out` instead of zeroing it.
+  """
   if kind == "mvsanywhere":
     template = template_variables(model_config, seed, real=convert_mvsa.NEW_BRANCHES)
     variables, report = convert_mvsa.convert_mvsanywhere_checkpoint(state_dict,
@@ -118,6 +178,14 @@ def convert_state_dict(kind: str, state_dict: Mapping[str, np.ndarray],
     # Every variable comes from the checkpoint: shapes are enough.
     template = template_variables(model_config, seed, real=())
     variables, report = convert_release.convert_release(state_dict, template=template)
+  elif kind == "video_depth_anything":
+    check_vda_model(model_config)
+    # Against the shapes first: a missing tensor or a channel width that does not fit fails
+    # at once, before the (slow to compile) initialisation of the whole model.
+    shapes = template_variables(model_config, seed, real=())
+    convert_vda(state_dict, _zero_views(shapes), keep_proj_out=keep_proj_out)
+    template = template_variables(model_config, seed)
+    variables, report = convert_vda(state_dict, template, keep_proj_out=keep_proj_out)
   else:
     template = template_variables(model_config, seed)
     if kind == "depth_anything_v2":
@@ -161,7 +229,7 @@ def load_variables(out_dir: str | pathlib.Path) -> dict[str, Any]:
 
 def _report_text(report: Any) -> str:
   lines = [str(report)]
-  for field in ("unused", "new", "kept"):
+  for field in ("unused", "skipped", "new", "kept"):
     names = getattr(report, field, [])
     if names:
       lines.append(f"{field}:")
@@ -170,7 +238,7 @@ def _report_text(report: Any) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-  parser = argparse.ArgumentParser(prog="python -m drivemvs_jax.convert",
+  parser = argparse.ArgumentParser(prog=PROG,
                                    description=__doc__.split("\n\n")[0])
   parser.add_argument("--kind", required=True, choices=KINDS)
   parser.add_argument("--input", required=True, help=".safetensors/.npz/.pth/.ckpt weights")
@@ -181,14 +249,20 @@ def main(argv: Sequence[str] | None = None) -> int:
                            "drivemvs_release, else 'full')")
   parser.add_argument("--targets", default="mono_encoder,combiner",
                       help="--kind dinov2: comma-separated targets")
+  parser.add_argument("--keep_proj_out", action="store_true",
+                      help="--kind video_depth_anything: keep VDA's proj_out (default: zeroed "
+                           "as the release does, each temporal layer starting as the identity)")
   parser.add_argument("--seed", type=int, default=0, help="init seed of what is not converted")
   parser.add_argument("--out", required=True, help="new output directory")
   args = parser.parse_args(argv)
+  if args.keep_proj_out and args.kind != "video_depth_anything":
+    parser.error("--keep_proj_out: only for --kind video_depth_anything")
   variant = args.variant or DEFAULT_VARIANT.get(args.kind, "full")
   model_config = load_model_config(args.config, variant)
   state_dict = common.load_state_dict(args.input)
   variables, report = convert_state_dict(args.kind, state_dict, model_config, seed=args.seed,
-                                         dinov2_targets=args.targets.split(","))
+                                         dinov2_targets=args.targets.split(","),
+                                         keep_proj_out=args.keep_proj_out)
   out = save_variables(args.out, variables, report)
   print(report)
   print(f"wrote {out} (params + batch_stats); use it as config.init_from")
@@ -196,4 +270,11 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 if __name__ == "__main__":
-  sys.exit(main())
+  try:
+    sys.exit(main())
+  except (FileNotFoundError, FileExistsError, KeyError, ValueError) as e:
+    # The user's files or config (the messages name the file, key or tensor): one line, no
+    # traceback, argparse's exit status.
+    print(f"{PROG}: error: {e.args[0] if isinstance(e, KeyError) and e.args else e}",
+          file=sys.stderr)
+    sys.exit(2)

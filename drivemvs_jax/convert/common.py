@@ -30,6 +30,7 @@ import json
 import os
 import pathlib
 import re
+import zipfile
 from collections.abc import Iterable, Mapping
 from typing import Any
 
@@ -118,6 +119,48 @@ def _load_torch(path: pathlib.Path) -> Mapping[str, Any]:
   return _unwrap_checkpoint(obj, path)
 
 
+class WeightsFileError(ValueError):
+  """A weights file cannot be read as its suffix says; the message names the file."""
+
+
+# What each numpy-readable suffix must hold, said when a file does not.
+_EXPECTED_CONTENT = {
+    ".safetensors": "a safetensors file (8-byte header length, JSON header, tensor bytes), "
+                    "as written by safetensors' save_file",
+    ".npz": "a numpy .npz archive of arrays without pickled objects, as written by np.savez",
+}
+
+
+def _load_numpy_weights(path: pathlib.Path, suffix: str) -> dict[str, np.ndarray]:
+  """A .safetensors or .npz file's arrays; WeightsFileError naming the file if it is not one.
+
+  The libraries' own errors ("header too large", "File is not a zip file") name neither the
+  file nor what it should hold; a truncated download or a renamed .pth looks like this.
+  """
+  from safetensors import SafetensorError  # pylint: disable=g-import-not-at-top
+  from safetensors.numpy import load_file  # pylint: disable=g-import-not-at-top
+
+  def error(cause: Exception | str) -> WeightsFileError:
+    what = f"{type(cause).__name__}: {cause}" if isinstance(cause, Exception) else cause
+    return WeightsFileError(f"{path}: cannot read the weights ({what}); expected "
+                            f"{_EXPECTED_CONTENT[suffix]}")
+
+  unreadable = (SafetensorError, OSError, ValueError, EOFError, zipfile.BadZipFile)
+  try:
+    if suffix == ".safetensors":
+      return load_file(str(path))
+    obj = np.load(path, allow_pickle=False)
+  except unreadable as e:
+    raise error(e) from e
+  if not isinstance(obj, np.lib.npyio.NpzFile):  # a single .npy array under this name
+    raise error(f"a single {type(obj).__name__}, not an archive")
+  with obj as f:
+    try:  # members are decompressed here: a damaged one fails only now
+      return {k: f[k] for k in f.files}
+    except unreadable as e:
+      raise error(e) from e
+
+
 def load_state_dict(path: PathLike) -> StateDict:
   """Loads a flat PyTorch state dict as numpy arrays (floating tensors as float32).
 
@@ -132,12 +175,8 @@ def load_state_dict(path: PathLike) -> StateDict:
   if not path.is_file():
     raise FileNotFoundError(f"weights file not found: {path}")
   suffix = path.suffix.lower()
-  if suffix == ".safetensors":
-    from safetensors.numpy import load_file  # pylint: disable=g-import-not-at-top
-    raw = load_file(str(path))
-  elif suffix == ".npz":
-    with np.load(path, allow_pickle=False) as f:
-      raw = {k: f[k] for k in f.files}
+  if suffix in _EXPECTED_CONTENT:
+    raw = _load_numpy_weights(path, suffix)
   elif suffix in _TORCH_SUFFIXES:
     raw = _load_torch(path)
   else:

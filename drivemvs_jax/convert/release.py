@@ -201,6 +201,16 @@ def convert_temporal_dpt_head(state_dict: Mapping[str, np.ndarray], *, prefix: s
   return mapper.finish(prefix=prefix, strict_unused=True)
 
 
+def vda_temporal_pattern(dst: str = "decoder") -> str:
+  """Regex (full match) of the variables under the temporal layers `dst/temporal_{i}`."""
+  return re.escape(_join("params", dst, "temporal_")) + r"\d/.*"
+
+
+def vda_motion_pattern(dst: str = "decoder") -> str:
+  """Regex of the temporal layers' motion embeddings (paper form), which VDA does not have."""
+  return re.escape(_join("params", dst, "temporal_")) + r"\d/motion/.*"
+
+
 def convert_vda_motion_modules(state_dict: Mapping[str, np.ndarray], *,
                                template: Mapping[str, Any], dst: str = "decoder",
                                zero_proj_out: bool = True
@@ -210,14 +220,16 @@ def convert_vda_motion_modules(state_dict: Mapping[str, np.ndarray], *,
   Takes `head.motion_modules.{0..3}.temporal_transformer.*` into `dst/temporal_{i}` of
   `template` (initialised variables of the model, or of the decoder with dst=''), and with
   `zero_proj_out` (the release's `load_temporal_weights`) zeroes `proj_out` again. Every other
-  leaf keeps the template's value (report.missing); every other VDA key is skipped.
+  leaf keeps the template's value (report.missing), the paper form's motion embedding
+  (`temporal_{i}/motion`, `TemporalLayer(use_motion=True)`; VDA has none) included; every
+  other VDA key is skipped.
   """
   mapper = common.KeyMapper(state_dict, template=template,
                             source_name="Video-Depth-Anything checkpoint")
   map_motion_modules(mapper, VDA_MOTION_PREFIX, dst, zero_proj_out=zero_proj_out)
   mapper.skip(f"(?!{re.escape(VDA_MOTION_PREFIX)}).*")
-  written = re.escape(_join("params", dst, "temporal_"))
-  return mapper.finish(allow_missing=[f"(?!{written}\\d/).*"], strict_unused=True)
+  return mapper.finish(allow_missing=[f"(?!{vda_temporal_pattern(dst)}).*",
+                                      vda_motion_pattern(dst)], strict_unused=True)
 
 
 # ------------------------------------------------------------------------------------------

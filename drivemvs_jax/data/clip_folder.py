@@ -16,24 +16,29 @@ Layout of one clip directory::
 
 Text files accept blank lines and '#' comments. Frame files are named by the zero-padded frame
 index (6 digits). `read_clip` validates the structure eagerly and decodes frames lazily;
-`validate_clip(..., check_files=True)` additionally decodes every file.
+`validate_clip(..., check_files=True)` additionally decodes every file; so does the command line:
+
+  python -m drivemvs_jax.data.clip_folder --check CLIP   # one line: a summary, or the problem
 
 The LiDAR frame is whatever the clip's calibration says; the synthetic world and KITTI use
 x forward, y left, z up.
 """
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import json
 import logging
 import math
 import os
 import pathlib
+import sys
 from typing import Any, Iterable, Mapping, Sequence
 
 import cv2
 import numpy as np
 
+from drivemvs_jax.data.sources.base import DataError
 from drivemvs_jax.geometry import cameras
 
 CLIP_FORMAT = "drivemvs-clip/1"
@@ -44,8 +49,12 @@ DEFAULT_DEPTH_SCALE = 256.0
 _log = logging.getLogger(__name__)
 
 
-class ClipFormatError(ValueError):
-  """A clip folder does not follow the format; the message names the file and the expectation."""
+class ClipFormatError(DataError):
+  """A clip folder does not follow the format; the message names the file and the expectation.
+
+  A DataError (a ValueError): the pipeline's bad-data handling and the entry points' one-line
+  data errors cover it.
+  """
 
 
 # ----------------------------------------------------------------------------------------------
@@ -638,3 +647,39 @@ def write_clip(out_dir: str | os.PathLike, frames: Iterable[Mapping[str, Any]], 
                int(image_hw[1])], "fps": float(fps), "depth_scale": float(depth_scale)})
   (root / "clip.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
   return root
+
+
+# ----------------------------------------------------------------------------------------------
+# Command line.
+# ----------------------------------------------------------------------------------------------
+
+
+def summary_line(seq: ClipSequence) -> str:
+  """One line describing a validated clip: frames, size, rate and which optional parts it has."""
+  parts = [name for name, present in (("lidar", seq.has_lidar), ("depth", seq.has_depth),
+                                      ("sky", seq.has_sky),
+                                      ("conditions", seq.conditions is not None)) if present]
+  return (f"{seq.root}: ok: {len(seq)} frames, {seq.image_hw[0]}x{seq.image_hw[1]}, "
+          f"{seq.fps:g} fps, {', '.join(parts) or 'images and poses only'}")
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+  prog = "python -m drivemvs_jax.data.clip_folder"
+  parser = argparse.ArgumentParser(
+      prog=prog, description="Validates a clip folder (every file is decoded) and prints one "
+      "line: a summary, or the first problem with the file it is in (exit status 2).")
+  parser.add_argument("--check", required=True, metavar="DIR", help="the clip folder")
+  args = parser.parse_args(argv)
+  try:
+    seq = read_clip(args.check, check_files=True)
+  except (ClipFormatError, OSError) as e:
+    # The message names the file (and what was expected); a traceback would only bury it.
+    message = "; ".join(line.strip() for line in str(e).splitlines() if line.strip())
+    print(f"{prog}: error: {message}", file=sys.stderr)
+    return 2
+  print(summary_line(seq))
+  return 0
+
+
+if __name__ == "__main__":
+  sys.exit(main())

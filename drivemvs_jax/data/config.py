@@ -35,6 +35,8 @@ def source_config(reader: str, root: str = "", weight: float = 1.0, **overrides
     reader: key of `drivemvs_jax.data.sources.READERS` (synthetic, clip, vkitti2, tartanair,
       tartanground, mvssynth, kitti_raw, ddad, waymo).
     root: dataset root on disk ('' for synthetic).
+    root_hint: how to set `root`, said when it does not exist (configs/full.py: set
+      --config.data_root, which every root follows); '' names the source's own `root` flag.
     weight: relative sampling weight in the training mixture.
     prompt: 'lidar' (project the frame's real LiDAR sweep), 'synthesize' (virtual LiDAR from
       dense GT depth, training sets without LiDAR) or 'auto' (lidar when the frame has one).
@@ -50,6 +52,7 @@ def source_config(reader: str, root: str = "", weight: float = 1.0, **overrides
   cfg = ml_collections.ConfigDict()
   cfg.reader = reader
   cfg.root = root
+  cfg.root_hint = ""
   cfg.weight = float(weight)
   cfg.prompt = "auto"
   cfg.beams = 0

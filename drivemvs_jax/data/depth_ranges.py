@@ -1,7 +1,8 @@
 """Depth-range rules of the evaluation (`config.eval.depth_range`), computed on the host per clip.
 
 The range goes into the batch (`depth_range [B,2]`), so the model runs with its default
-`depth_range_mode="batch"`; only 'mvsanywhere' leaves it to the model's in-graph heuristic.
+`depth_range_mode="batch"`; only 'mvsanywhere' and 'release' (MODEL_RANGE_RULES) leave it to the
+model's in-graph rules.
 
 Rules (RELEASE.md §6):
 * `prompt`: (0.5 q02, 2 q98) of every valid prompt value of the clip (all valid views and
@@ -23,7 +24,14 @@ Rules (RELEASE.md §6):
   takes `fixed`; d_max is kept >= 1.01 d_min.
 * `fixed`: `data.depth_range.fixed`.
 * `mvsanywhere`: the batch gets the `prompt` range (what non-model predictors such as the
-  densification baselines use for their fill); the model computes its own range in the graph.
+  densification baselines use for their fill); the model computes its own range in the graph
+  (`depth_range_mode="mvsanywhere"`: the pose heuristic per frame, no guards).
+* `release`: as `mvsanywhere` on the host; the model computes the release's own per-clip rule
+  in the graph (`depth_range_mode="release"`, `models.depth_range.release_depth_range`): (0.5
+  q(0.002), 2 q(0.998)) of the clip's reference and transferred source prompts, not clamped,
+  and without prompts the guarded pose heuristic shared over the clip. It reproduces the
+  release's test-time range; `auto` stays the host rule of the comparison tables in both model
+  forms.
 
 `batch_depth_ranges` also returns, per clip, the rule actually used ('prompt', 'heuristic',
 'gt' or 'fixed'), which evaluation writes to frames.csv.
@@ -39,7 +47,10 @@ from drivemvs_jax import conventions
 from drivemvs_jax.data import transforms
 from drivemvs_jax.models import depth_range as model_depth_range
 
-RANGE_RULES = ("auto", "prompt", "heuristic", "gt", "fixed", "mvsanywhere")
+RANGE_RULES = ("auto", "prompt", "heuristic", "gt", "fixed", "mvsanywhere", "release")
+# Rules a model computes in its graph (the value is its `depth_range_mode`); the batch still gets
+# the `prompt` range, for the predictors that read it.
+MODEL_RANGE_RULES = ("mvsanywhere", "release")
 
 # The release's static-clip guards (DepthModel.estimate_depth_range), shared with the model's
 # in-graph release rule (`models.depth_range.release_depth_range`).
@@ -128,7 +139,7 @@ def clip_depth_range(arrays: Mapping[str, Any], b: int, rule: str, data_config
   valid = np.asarray(arrays["view_valid"][b], bool)
   prompts = np.asarray(arrays["prompt"][b])[valid]
   has_prompt = bool(np.any(prompts > 0))
-  if rule in ("prompt", "mvsanywhere") or (rule == "auto" and has_prompt):
+  if rule == "prompt" or rule in MODEL_RANGE_RULES or (rule == "auto" and has_prompt):
     return (transforms.prompt_depth_range(prompts, clamp, fixed).astype(np.float32),
             "prompt" if has_prompt else "fixed")
   # 'heuristic', or 'auto' without any prompt.
@@ -150,5 +161,5 @@ def batch_depth_ranges(arrays: Mapping[str, Any], rule: str, data_config
   return ranges, used
 
 
-__all__ = ["RANGE_RULES", "batch_depth_ranges", "check_rule", "clip_depth_range",
-           "gt_clip_range", "heuristic_clip_range", "heuristic_frame_ranges"]
+__all__ = ["MODEL_RANGE_RULES", "RANGE_RULES", "batch_depth_ranges", "check_rule",
+           "clip_depth_range", "gt_clip_range", "heuristic_clip_range", "heuristic_frame_ranges"]

@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import collections
 import logging
+import pathlib
 from typing import Any
 
 import grain
@@ -127,6 +128,21 @@ class ClipLoader:
                          f"{self.entries[s]['name']!r}; giving up")
 
 
+def _open_source(data_cfg, name: str, src_cfg, split: str) -> list[Any]:
+  """`open_source`; a root that does not exist is reported with how to set it (the source's
+  `root_hint`, e.g. configs/full.py's `--config.data_root`, else its own `root` flag): the
+  reader alone can only name the path, and `/mvssynth` does not say that data_root is unset."""
+  try:
+    return sources_lib.open_source(src_cfg, split)
+  except base.DataError as e:
+    root = str(src_cfg.get("root", "") or "")
+    if src_cfg.reader == "synthetic" or (root and pathlib.Path(root).exists()):
+      raise
+    group = "eval_sources" if split == "eval" and len(data_cfg.eval_sources) else "sources"
+    hint = src_cfg.get("root_hint", "") or f"set --config.data.{group}.{name}.root"
+    raise base.DataError(f"data source {name!r}: root {root!r} does not exist; {hint}") from e
+
+
 def build_entries(data_cfg, split: str) -> list[dict[str, Any]]:
   """Per source: name, config, sequences and clips `[(sequence index, Clip)]`."""
   if split not in SPLITS:
@@ -137,7 +153,7 @@ def build_entries(data_cfg, split: str) -> list[dict[str, Any]]:
       int(data_cfg.eval_clip_step) or T * stride)
   entries = []
   for name, src_cfg in _source_configs(data_cfg, split):
-    sequences = sources_lib.open_source(src_cfg, split)
+    sequences = _open_source(data_cfg, name, src_cfg, split)
     clips = []
     for q, seq in enumerate(sequences):
       for clip in tuples.make_clips(seq.poses(), T, N, stride, step, data_cfg.tuples):

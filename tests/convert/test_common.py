@@ -96,6 +96,37 @@ def test_load_state_dict_formats(tmp_path):
     common.load_state_dict(tmp_path / "nothere.safetensors")
 
 
+def test_corrupt_weights_files_are_named_with_what_was_expected(tmp_path):
+  """A file that is not what its suffix says: the error names the file and the format, with
+  the library's own reason ("header too large" alone names neither)."""
+  save_file({"w": np.arange(64, dtype=np.float32)}, str(tmp_path / "good.safetensors"))
+  data = (tmp_path / "good.safetensors").read_bytes()
+  np.savez(tmp_path / "good.npz", w=np.arange(64, dtype=np.float32))
+  np.save(tmp_path / "one.npy", np.zeros(3))
+  cases = {
+      "text.safetensors": (b"this is not a safetensors file", "header too large"),
+      "truncated.safetensors": (data[: len(data) // 2], "SafetensorError"),
+      "text.npz": (b"this is not a zip archive", "pickled"),
+      "truncated.npz": ((tmp_path / "good.npz").read_bytes()[:40], "BadZipFile"),
+      "array.npz": ((tmp_path / "one.npy").read_bytes(), "a single ndarray, not an archive"),
+  }
+  for name, (content, reason) in cases.items():
+    path = tmp_path / name
+    path.write_bytes(content)
+    expected = "a safetensors file" if name.endswith(".safetensors") else "a numpy .npz archive"
+    with pytest.raises(common.WeightsFileError) as info:
+      common.load_state_dict(path)
+    message = str(info.value)
+    assert message.startswith(f"{path}: cannot read the weights ("), message
+    assert reason in message and f"; expected {expected}" in message, message
+    assert "\n" not in message and isinstance(info.value, ValueError)
+    if name != "array.npz":  # (np.load succeeded there: no library exception)
+      assert info.value.__cause__ is not None  # the library's exception stays chained
+  # The good files still load.
+  assert common.load_state_dict(tmp_path / "good.safetensors")["w"].shape == (64,)
+  assert common.load_state_dict(tmp_path / "good.npz")["w"].shape == (64,)
+
+
 @pytest.mark.skipif(importlib.util.find_spec("torch") is not None, reason="torch installed")
 def test_torch_files_without_torch_give_install_hint(tmp_path):
   (tmp_path / "m.ckpt").write_bytes(b"\0")

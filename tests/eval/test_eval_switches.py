@@ -7,6 +7,7 @@ import pathlib
 import subprocess
 import sys
 
+import flax.linen as nn
 import numpy as np
 import pytest
 from safetensors.numpy import load_file
@@ -137,7 +138,8 @@ def test_each_range_rule_on_a_hand_built_batch():
     np.testing.assert_allclose(ranges[b], [gt[valid].min(), gt[valid].max()], rtol=1e-6)
   assert used == ["gt"] * 2
   # prompt / auto with prompts: (0.5 q02, 2 q98) of every valid view's prompts, clamped.
-  for rule in ("prompt", "auto", "mvsanywhere"):
+  # mvsanywhere / release: the models compute their own; the batch gets the prompt range.
+  for rule in ("prompt", "auto", "mvsanywhere", "release"):
     ranges, used = depth_ranges.batch_depth_ranges(arrays, rule, data_cfg)
     for b in range(2):
       vals = arrays["prompt"][b][arrays["prompt"][b] > 0].astype(np.float64)
@@ -348,7 +350,7 @@ def test_lidar64_gt_scores_only_at_the_pixels_of_the_full_sweep(tmp_path):
 
 @pytest.mark.parametrize("key,value,choices", [
     ("prompt_mode", "sometimes", "both, cur_only, src_only, none or all"),
-    ("depth_range", "lidar", "auto, prompt, heuristic, gt, fixed, mvsanywhere"),
+    ("depth_range", "lidar", "auto, prompt, heuristic, gt, fixed, mvsanywhere, release"),
     ("synthetic.gt", "sparse", "dense, lidar64"),
 ])
 def test_bad_switch_values_are_one_line_errors(key, value, choices, tmp_path):
@@ -400,3 +402,110 @@ def test_host_heuristic_equals_the_models_jnp_heuristic():
   ref_min = np.maximum(np.asarray(ref_min), np.asarray(ref_max) / 1000)
   np.testing.assert_allclose(d_min, ref_min, rtol=1e-6)
   np.testing.assert_allclose(d_max, np.asarray(ref_max), rtol=1e-6)
+
+
+# ------------------------------------------------------------------------------------------
+# The release's in-graph range rule (eval.depth_range='release')
+# ------------------------------------------------------------------------------------------
+
+
+def _release_test_model_config():
+  """The release form at `release_tiny`'s widths with 6-block ViTs (as the `test` variant)."""
+  from drivemvs_jax.models import variants  # pylint: disable=g-import-not-at-top
+  cfg = variants.model_config("release_tiny")
+  cfg.mono.depth, cfg.mono.layers = 6, (0, 1, 2, 3, 4, 5)
+  cfg.combiner.depth = 6
+  cfg.combiner.fuse_blocks = cfg.combiner.output_blocks = (2, 3, 4, 5)
+  return cfg
+
+
+def _release_rule_batch():
+  """Clip 0: prompts in every view (sources 0.3 / 0.6 m along x, so their transfer lands
+  shifted in the reference); clip 1: none, frame 0 moving, frame 1 static."""
+  b, t, v, h, w = 2, 2, 3, 32, 48
+  arrays = _hand_batch(b=b, t=t, v=v, h=h, w=w)
+  arrays["prompt"][1] = 0.0
+  arrays["cam_T_world"][1, 1, :, 0, 3] = 0.0
+  arrays["depth_range"][:] = (1.0, 50.0)  # what a model with its own rule must not read
+  return arrays
+
+
+def test_release_rule_is_the_models_in_graph_range():
+  """`eval.depth_range=release` runs the model with depth_range_mode='release': its range is
+  `models.depth_range.release_depth_range` of the batch, not the batch's range."""
+  import jax  # pylint: disable=g-import-not-at-top
+  from flax.core import meta  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.geometry import prompt_transfer  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.models import depth_range as model_depth_range  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.models import drivemvs  # pylint: disable=g-import-not-at-top
+  arrays = _release_rule_batch()
+  b, t, v, h, w = arrays["prompt"].shape
+  model = drivemvs.build_model(_release_test_model_config())
+  inputs = {k: arrays[k] for k in ("images", "K", "cam_T_world", "view_valid", "prompt",
+                                   "depth_range")}
+  # The range depends on the batch only: any parameter values do (zeros, no init to compile).
+  shapes = meta.unbox(jax.eval_shape(lambda k: drivemvs.init_variables(model, inputs, k),
+                                     jax.random.key(0)))
+  variables = jax.tree.map(lambda s: np.zeros(s.shape, s.dtype), shapes)
+  cfg = evaluate.with_defaults(None)
+  cfg.eval.depth_range = "release"
+  cfg.eval.output_keys = ("depth_range",)  # the rest of the network is never compiled
+  out = np.asarray(evaluate.make_eval_step(model, cfg)(variables, inputs)["depth_range"])
+  assert out.shape == (b, t, 2)
+
+  bt = b * t
+  K = arrays["K"].reshape(bt, v, 3, 3)
+  poses = arrays["cam_T_world"].reshape(bt, v, 4, 4).astype(np.float64)
+  prompt = arrays["prompt"].reshape(bt, v, h, w)
+  valid = arrays["view_valid"].reshape(bt, v)
+  src_T_ref = (poses[:, 1:] @ np.linalg.inv(poses[:, :1])).astype(np.float32)
+  ref_T_src = (poses[:, :1] @ np.linalg.inv(poses[:, 1:])).astype(np.float32)
+  _, transferred = prompt_transfer.transfer_source_prompts(prompt[:, 1:], K[:, 1:], K[:, 0],
+                                                           ref_T_src, valid[:, 1:])
+  assert np.asarray(transferred)[:t].any()
+  d_min, d_max, rule = model_depth_range.release_depth_range(
+      src_T_ref, K[:, 1, 0, 0], w, prompt[:, 0], transferred, t, valid[:, 1:])
+  want = np.stack([np.asarray(d_min), np.asarray(d_max)], -1).reshape(b, t, 2)
+  np.testing.assert_allclose(out, want, rtol=1e-6)
+  np.testing.assert_array_equal(np.asarray(rule["has_prompt_per_clip"]), [True, False])
+  # Clip 1 by hand: frame 0's heuristic (min |t| f / W, max |t| f / (0.01 W)), frame 1 static
+  # (the release's [0.5, 150] m fallback), shared over the clip.
+  np.testing.assert_allclose(out[1], [[0.3 * 20 / w, 150.0]] * t, rtol=1e-6)
+  # Clip 0: the release's quantiles, not the host's prompt rule (0.5 q02, 2 q98, clamped).
+  host, _ = depth_ranges.batch_depth_ranges(arrays, "prompt", data_config_lib.default_data_config())
+  assert not np.allclose(out[0, 0], host[0], rtol=1e-3)
+  assert not np.allclose(out[0, 0], arrays["depth_range"][0], rtol=1e-3)
+
+
+class _OwnRangeStandIn(nn.Module):
+  """The stand-in with DriveMVS's `depth_range_mode` argument (it must be 'release')."""
+
+  @nn.compact
+  def __call__(self, batch, *, train: bool = False, depth_range_mode: str = "batch"):
+    assert depth_range_mode == "release", depth_range_mode
+    return ef.StandInDepth(name="inner")(batch, train=train)
+
+
+def test_release_rule_rows_log_the_rule_and_no_host_range(config, tmp_path, clip_batch):
+  import jax  # pylint: disable=g-import-not-at-top
+  cfg = evaluate.with_defaults(config)
+  cfg.eval.depth_range = "release"
+  cfg.eval.max_frames = 4
+  _, arrays = clip_batch
+  model = _OwnRangeStandIn()
+  variables = model.init(jax.random.key(0), {k: arrays[k] for k in ("images", "depth_range")},
+                         depth_range_mode="release")
+  predictor = evaluate.ModelPredictor(model, variables, cfg, name="release_rule")
+  assert not predictor.uses_batch_range and predictor.model_range_rule == "release"
+  res = evaluate.run_evaluation({"release_rule": predictor, "c": baselines.ConstantPredictor()},
+                                ["clips"], cfg, tmp_path, progress=False, print_table=False)
+  assert res["clips"]["release_rule"]["depth_range"] == "release"
+  with open(tmp_path / "frames.csv") as f:
+    rows = list(csv.DictReader(f))
+  assert {r["predictor"] for r in rows} == {"release_rule", "c"}
+  for r in rows:
+    if r["predictor"] == "release_rule":
+      assert r["range_rule"] == "release" and np.isnan(float(r["d_min"])), r
+      assert np.isnan(float(r["d_max"]))
+    else:  # the baseline still gets the host's range (the prompt rule)
+      assert r["range_rule"] == "prompt" and float(r["d_min"]) < float(r["d_max"]), r

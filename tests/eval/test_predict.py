@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 
+import cv2
 import numpy as np
 import pytest
 
@@ -115,7 +116,25 @@ def test_clip_without_lidar_and_other_model_size(clip, tmp_path):
   assert depth.shape == ef.CLIP_HW
   np.testing.assert_array_equal(depth[8:56], 7.0)  # the crop box rows 8..55
   assert not np.any(depth[:8]) and not np.any(depth[56:])
-  assert summary["video"] and (out / "depth.mp4").stat().st_size > 0
+  assert summary["video"]
+  # The video holds one frame per clip frame, each the vis picture (image | depth) of that
+  # frame at its size; mp4v is lossy, so the pixels are compared on average. (cv2 reports
+  # no frame count for this container: the frames are counted by reading them.)
+  cap = cv2.VideoCapture(str(out / "depth.mp4"))
+  assert cap.isOpened()
+  frames = []
+  while True:
+    ok, frame = cap.read()
+    if not ok:
+      break
+    frames.append(frame[..., ::-1])
+  cap.release()
+  assert len(frames) == ef.CLIP_FRAMES
+  for f, frame in enumerate(frames):
+    vis = cv2.imread(str(out / "vis" / f"{f:06d}.png"))[..., ::-1]
+    assert frame.shape == vis.shape == (ef.CLIP_HW[0], 2 * ef.CLIP_HW[1], 3)
+    error = np.abs(frame.astype(np.float64) - vis).mean()
+    assert error < 4.0, (f, error)  # measured <= 2.9; the next frame's picture: >= 5.7
 
 
 def test_malformed_clip_error_names_the_file(clip, tmp_path):

@@ -139,12 +139,29 @@ def test_bad_data_raises_or_skips_with_a_log_line(tmp_path, caplog):
     pipeline.make_dataset(_cfg(root, batch_size=1), "eval", seed=0)[0]
 
 
+def test_missing_root_says_which_flag_sets_it(tmp_path):
+  """The reader can only name the path; the pipeline adds the flag that sets it: the source's
+  own root, or the config's `root_hint` (configs/full.py: --config.data_root)."""
+  from drivemvs_jax.data import sources  # pylint: disable=g-import-not-at-top
+  cfg = _cfg(tmp_path / "nothere")
+  with pytest.raises(sources.DataError) as info:
+    pipeline.make_dataset(cfg, "train", seed=0)
+  assert str(info.value) == (f"data source 'plane': root '{tmp_path / 'nothere'}' does not "
+                             "exist; set --config.data.sources.plane.root")
+  cfg.eval_sources = {"held_out": config_lib.source_config("clip", root="")}
+  with pytest.raises(sources.DataError, match=r"root '' does not exist; set "
+                     r"--config\.data\.eval_sources\.held_out\.root$"):
+    pipeline.make_dataset(cfg, "eval", seed=0)
+  cfg.eval_sources.held_out.root_hint = "set --config.data_root to the folder holding clips/"
+  with pytest.raises(sources.DataError, match=r"does not exist; set --config\.data_root to"):
+    pipeline.make_dataset(cfg, "eval", seed=0)
+  # A root that exists keeps the reader's own message (what is wrong inside it).
+  (tmp_path / "empty").mkdir()
+  with pytest.raises(sources.DataError, match=r"empty: no clip folders"):
+    pipeline.make_dataset(_cfg(tmp_path / "empty"), "train", seed=0)
+
+
 def test_default_config_reads_the_synthetic_world():
-  try:
-    from drivemvs_jax.data.sources import synthetic as synthetic_source
-    synthetic_source._sequence_class()
-  except ImportError:
-    pytest.skip("synthetic world (drivemvs_jax.data.synthetic) not available yet")
   cfg = config_lib.default_data_config()
   cfg.sources.synthetic.num_sequences = 2
   cfg.sources.synthetic.num_frames = 3

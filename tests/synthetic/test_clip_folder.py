@@ -1,5 +1,7 @@
 """The clip folder format: round trip, validator errors, and the synthetic exporter CLI."""
 import json
+import subprocess
+import sys
 
 import cv2
 import numpy as np
@@ -198,3 +200,28 @@ def test_exporter_cli_writes_valid_clips(tmp_path):
   np.testing.assert_array_equal(got["image"], ref["image"])
   with pytest.raises(SystemExit):
     cli.main(["export", "--out", str(out), "--size", "24by32"])
+
+
+def _check_cli(*args):
+  return subprocess.run([sys.executable, "-m", "drivemvs_jax.data.clip_folder", *map(str, args)],
+                        capture_output=True, text=True, timeout=120)
+
+
+def test_check_cli_prints_one_line_summary_or_error(clip):
+  root, _ = clip
+  proc = _check_cli("--check", root)
+  assert proc.returncode == 0, proc.stderr[-2000:]
+  assert proc.stdout == (f"{root}: ok: 3 frames, 12x16, 10 fps, lidar, depth, sky, "
+                         "conditions\n")
+  assert proc.stderr == ""  # (no runpy double-import warning either)
+  # A problem only decoding finds: the summary line is not printed, the error names the file.
+  (root / "depth" / "000001.png").write_bytes(b"not a png")
+  proc = _check_cli("--check", root)
+  assert proc.returncode == 2 and proc.stdout == ""
+  assert "Traceback" not in proc.stderr and len(proc.stderr.strip().splitlines()) == 1
+  assert proc.stderr.startswith("python -m drivemvs_jax.data.clip_folder: error: "
+                                f"{root / 'depth' / '000001.png'}"), proc.stderr
+  # Without arguments it says what it needs instead of doing nothing.
+  proc = _check_cli()
+  assert proc.returncode == 2 and "--check" in proc.stderr.strip().splitlines()[-1]
+

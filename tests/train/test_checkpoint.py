@@ -175,6 +175,11 @@ for step in range(1, 1000):
 
 @pytest.mark.slow
 def test_sigkill_during_async_save_leaves_a_restorable_step(tmp_path):
+  # The kill moment is random; the seed is printed (shown with a failure) and
+  # DRIVEMVS_TEST_SEED=<seed> replays it.
+  seed = int(os.environ.get("DRIVEMVS_TEST_SEED") or random.SystemRandom().randrange(2 ** 32))
+  print(f"seed {seed} (replay: DRIVEMVS_TEST_SEED={seed})")
+  rng = random.Random(seed)
   env = dict(os.environ, JAX_PLATFORMS="cpu", XLA_FLAGS="")
   proc = subprocess.Popen([sys.executable, "-c", _KILL_SCRIPT, str(tmp_path / "ck"),
                            str(HERE.parents[1])], stdout=subprocess.PIPE, env=env, text=True)
@@ -184,7 +189,7 @@ def test_sigkill_during_async_save_leaves_a_restorable_step(tmp_path):
     if not line:
       raise AssertionError(f"save loop exited early (rc {proc.poll()})")
     started = int(line)
-  time.sleep(random.uniform(0.0, 0.3))
+  time.sleep(rng.uniform(0.0, 0.3))
   proc.send_signal(signal.SIGKILL)
   proc.wait()
   with checkpoint.Checkpointer(tmp_path / "ck") as ck:

@@ -117,6 +117,14 @@ def test_second_invocation_resumes(run_a, tmp_path, cache_dir):
   assert (work / "checkpoints" / str(STEPS + 2)).is_dir()
 
 
+def _seeded_random(test_name):
+  """A `random.Random` for a test's kill moments; the seed is printed (pytest shows it with a
+  failure) and DRIVEMVS_TEST_SEED=<seed> replays the same draws."""
+  seed = int(os.environ.get("DRIVEMVS_TEST_SEED") or random.SystemRandom().randrange(2 ** 32))
+  print(f"{test_name}: seed {seed} (replay: DRIVEMVS_TEST_SEED={seed})")
+  return random.Random(seed)
+
+
 def _kill_at(work, overrides, step, delay):
   """Starts the run in `work`, SIGKILLs it `delay` s after it logs `step`; returns its log."""
   proc = multihost.popen(["loop", CONFIG, str(work), overrides], multihost.worker_env(devices=1))
@@ -140,15 +148,16 @@ def test_exact_resume_after_sigkill(run_a, tmp_path, cache_dir):
   work_a, _ = run_a
   work = tmp_path / "killed"
   overrides = json.dumps({"train.compilation_cache_dir": cache_dir})
-  save_step = random.choice([2, 4])
-  _kill_at(work, overrides, save_step, random.uniform(0.0, 0.05))
+  rng = _seeded_random("test_exact_resume_after_sigkill")
+  save_step = rng.choice([2, 4])
+  _kill_at(work, overrides, save_step, rng.uniform(0.0, 0.05))
   # Orbax commits a step by renaming its temporary folder to the step number: what survived
   # the kill (step 2's save may still have been finishing when step 4 was logged).
   ckpt_dir = work / "checkpoints"
   committed = sorted(int(p.name) for p in ckpt_dir.iterdir() if p.name.isdigit()) \
       if ckpt_dir.is_dir() else []
-  later = random.randint(save_step + 2, STEPS - 1)
-  log = "".join(_kill_at(work, overrides, later, random.uniform(0.0, 1.0)))
+  later = rng.randint(save_step + 2, STEPS - 1)
+  log = "".join(_kill_at(work, overrides, later, rng.uniform(0.0, 1.0)))
   if committed:
     assert f"step {committed[-1]} (workdir)" in log, (committed, log[-3000:])
   else:

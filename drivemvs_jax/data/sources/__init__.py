@@ -18,12 +18,9 @@ from typing import Callable
 from drivemvs_jax.data.sources import base
 from drivemvs_jax.data.sources.base import DataError, Frame, FrameSequence
 
+# The clip reader's ClipFormatError is a DataError. (Not importing clip_folder here keeps
+# `python -m drivemvs_jax.data.clip_folder` from importing that module twice.)
 BAD_DATA_ERRORS: tuple[type[Exception], ...] = (DataError, OSError)
-try:  # the clip reader's own error type counts as bad data too
-  from drivemvs_jax.data.clip_folder import ClipFormatError  # pylint: disable=g-import-not-at-top
-  BAD_DATA_ERRORS = BAD_DATA_ERRORS + (ClipFormatError,)
-except ImportError:  # pragma: no cover
-  pass
 
 
 def _synthetic(cfg, split):

@@ -1,0 +1,75 @@
+"""train.py's user errors: one line naming what to fix, exit status 2, no traceback.
+
+Each run fails before a model is built (at flag parsing, or when the data sources open), so
+these are seconds each; an internal error keeps its traceback.
+"""
+
+from __future__ import annotations
+
+import pathlib
+import subprocess
+import sys
+
+import ml_collections
+
+from drivemvs_jax import cli
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+
+
+def _train(*args, cwd=ROOT):
+  return subprocess.run([sys.executable, str(ROOT / "train.py"), *map(str, args)],
+                        capture_output=True, text=True, cwd=cwd, timeout=300)
+
+
+def _last_line(proc):
+  return proc.stderr.strip().splitlines()[-1]
+
+
+def test_train_py_names_a_config_field_that_does_not_exist(tmp_path):
+  proc = _train("--config", ROOT / "configs" / "tiny.py", "--workdir", tmp_path / "w",
+                "--config.train.nonexistent=5")
+  assert proc.returncode == 2, proc.stderr[-3000:]
+  assert "Traceback" not in proc.stderr
+  assert _last_line(proc).startswith(
+      "train.py: error: --config.train.nonexistent: no such config field (config.train has no "
+      "'nonexistent'; its fields: "), proc.stderr
+  assert "num_steps" in _last_line(proc)  # the fields there are, to pick from
+  assert not (tmp_path / "w").exists()  # nothing ran
+
+
+def test_unknown_field_message_points_at_the_first_missing_part():
+  cfg = ml_collections.ConfigDict({"train": {"num_steps": 5, "seed": 0}, "data": {}})
+  assert cli.unknown_field_message(cfg, "train.num_steps") is None
+  assert cli.unknown_field_message(cfg, "train.num_stepz") == (
+      "--config.train.num_stepz: no such config field (config.train has no 'num_stepz'; did "
+      "you mean --config.train.num_steps?)")
+  assert cli.unknown_field_message(cfg, "trian.seed") == (
+      "--config.trian.seed: no such config field (config has no 'trian'; did you mean "
+      "--config.train?)")
+  assert cli.unknown_field_message(cfg, "train.seed.x") == (
+      "--config.train.seed.x: no such config field (config.train.seed is the int 0, not a "
+      "section)")
+  assert cli.unknown_field_message(cfg, "data.root").endswith("its fields: none)")
+
+
+def test_train_py_keeps_the_traceback_of_an_internal_error(tmp_path):
+  """An AttributeError inside a config file is not a user's misspelt flag: it is re-raised."""
+  config = tmp_path / "broken.py"
+  config.write_text("def get_config():\n  return None.missing_attribute\n")
+  proc = _train("--config", config, "--workdir", tmp_path / "w", "--config.train.seed=1")
+  assert proc.returncode == 1, proc.stderr[-3000:]
+  assert "Traceback" in proc.stderr and "missing_attribute" in proc.stderr
+  assert "train.py: error" not in proc.stderr
+
+
+def test_train_py_full_config_without_data_root_names_the_flag(tmp_path):
+  proc = _train("--config", ROOT / "configs" / "full.py", "--workdir", tmp_path / "w")
+  assert proc.returncode == 2, proc.stderr[-3000:]
+  assert "Traceback" not in proc.stderr
+  # The first source in name order is mvssynth; its root is data_root ('') + '/mvssynth'.
+  assert _last_line(proc) == (
+      "train.py: error: data source 'mvssynth': root '/mvssynth' does not exist; set "
+      "--config.data_root to the folder holding tartanair/, tartanground/, vkitti2/, "
+      "mvssynth/"), proc.stderr[-3000:]
+  assert not (tmp_path / "w" / "checkpoints").exists()
