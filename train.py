@@ -2,10 +2,12 @@
 
 Kept short on purpose: the loop is `drivemvs_jax.train.loop.train_and_evaluate`. Override any
 config field from the command line (`--config.train.num_steps=100`); running again with the
-same `--workdir` resumes from its latest checkpoint. Multi-host: set JAX_COORDINATOR_ADDRESS,
-JAX_NUM_PROCESSES and JAX_PROCESS_ID (or launch under SLURM/MPI/TPU), same command everywhere.
-A config field that does not exist, or data that cannot be read, prints one line naming it (no
-traceback) and exits with status 2.
+same `--workdir` resumes from its latest checkpoint. Multi-host: the same command on every
+host, launched under SLURM / Open MPI / a TPU VM (`jax.distributed.initialize` detects it;
+`--config.distributed=auto|on|off`) or with JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and
+JAX_PROCESS_ID set. A config field that does not exist, data that cannot be read, or a mesh /
+batch that does not fit the devices prints one line naming it (no traceback) and exits with
+status 2.
 """
 
 import logging
@@ -18,6 +20,7 @@ from ml_collections import config_flags
 from drivemvs_jax import cli
 from drivemvs_jax.data import sources
 from drivemvs_jax.train import loop
+from drivemvs_jax.train import sharding
 
 _CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file.",
                                           lock_config=True)
@@ -33,9 +36,10 @@ def main(argv):
   logging.getLogger("drivemvs_jax").setLevel(logging.INFO)
   try:
     loop.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
-  except sources.DataError as e:
-    # The user's data (or where the config looks for it; clip folders' ClipFormatError too):
-    # the message names the file or the flag to set, a traceback would only bury it.
+  except (sources.DataError, sharding.LayoutError) as e:
+    # The user's data (or where the config looks for it; clip folders' ClipFormatError too),
+    # or a mesh / batch / cluster setting that does not fit the devices: the message names the
+    # file or the flag to set, a traceback would only bury it.
     cli.usage_error("train.py", e)
 
 

@@ -15,7 +15,20 @@ raises an error naming it when training starts. Prompts are synthesised from the
 truth (virtual LiDAR, 8-64 beams).
 
 Arguments: `synthetic` (the same model and recipe on the built-in synthetic world: no
-download), `steps=N`, `batch=B`, `sources=N` (source views per frame, 2..7), `frames=T`.
+download), `steps=N`, `batch=B` (global; default the paper's 6), `sources=N` (source views per
+frame, 2..7), `frames=T`, and the hardware presets below.
+
+Hardware presets: `gpus=N` (N GPUs, e.g. 4 or 8, on one or several hosts) or `tpu=v4-8` (4
+chips, 1 host) / `tpu=v5e-16` (16 chips, 4 hosts) set a pure data-parallel mesh of exactly that
+many devices (`mesh.data=N`; the loop stops at once, naming `--config.mesh.*`, when the
+devices found differ) and the global batch by one rule (`config_lib.hardware_batch`): the
+paper's 6 where it divides over the devices, otherwise rounded up to the next multiple of the
+device count, so every device gets the same number of clips and no fewer clips are seen than
+in the paper: gpus=4 -> 8 (2 per GPU), gpus=8 -> 8 (1), v4-8 -> 8 (2 per chip), v5e-16 -> 16
+(1). `per_device_batch=K` instead sets K clips per device (global K x devices); an explicit
+`batch=B` must divide over the devices. The learning rates and the 240k steps stay the
+paper's (no scaling with the batch). Without a preset the mesh fills whatever devices there
+are (`mesh.data=-1`) and the batch must divide over them (checked at start).
 
 Training memory: the ViT blocks run under `nn.scan` and every part is rematerialised
 (`model.remat`), and the TCC's attentions run over query chunks: XLA's compiled peak of the
@@ -24,18 +37,49 @@ train step at T=4, batch 1, 640x480 is 21.4 GB on the CPU backend (71 GB without
 the step is ~1/3 cheaper without recomputation.
 """
 
-from drivemvs_jax.config_lib import base_config, parse_arg
+from drivemvs_jax.config_lib import base_config, hardware_batch, parse_arg
 from drivemvs_jax.data import config as data_config
 from drivemvs_jax.models import variants as model_variants
 
 PAPER_SOURCES = ("tartanair", "tartanground", "vkitti2", "mvssynth")
+PAPER_BATCH = 6
+# TPU slices by name: (JAX devices, hosts). A v4 chip is one JAX device (megacore), so v4-8 is
+# 4 chips on one host; v5e-16 (v5litepod-16) is 16 chips on 4 hosts of 4.
+TPU_SLICES = {"v4-8": (4, 1), "v5e-16": (16, 4)}
+
+
+def _devices(args) -> int:
+  """The preset's device count (0 without a preset)."""
+  if args.gpus and args.tpu:
+    raise ValueError(f"configs/full.py: gpus={args.gpus} and tpu={args.tpu!r} both set; pick "
+                     "one")
+  if args.gpus < 0:
+    raise ValueError(f"configs/full.py: gpus={args.gpus}: expected a positive GPU count")
+  if args.tpu:
+    if args.tpu not in TPU_SLICES:
+      raise ValueError(f"configs/full.py: tpu={args.tpu!r} unknown; known: "
+                       f"{', '.join(TPU_SLICES)} (other slices: --config.mesh.data and "
+                       "batch=B)")
+    return TPU_SLICES[args.tpu][0]
+  return args.gpus
 
 
 def get_config(arg=None):
-  args = parse_arg(arg, synthetic=False, steps=240_000, batch=6, sources=2, frames=4,
-                   root="")
+  args = parse_arg(arg, synthetic=False, steps=240_000, batch=0, sources=2, frames=4,
+                   root="", gpus=0, tpu="", per_device_batch=0)
+  devices = _devices(args)
+  if devices:
+    batch = hardware_batch(PAPER_BATCH, devices, batch=args.batch,
+                           per_device_batch=args.per_device_batch, where="configs/full.py")
+  elif args.per_device_batch:
+    raise ValueError(f"configs/full.py: per_device_batch={args.per_device_batch} needs a "
+                     "device count: add gpus=N or tpu=v4-8|v5e-16 (or give batch=B)")
+  else:
+    batch = args.batch or PAPER_BATCH
   config = base_config(variant="full", image_hw=(480, 640), frames=args.frames,
-                       sources=args.sources, batch_size=args.batch, num_steps=args.steps)
+                       sources=args.sources, batch_size=batch, num_steps=args.steps)
+  if devices:
+    config.mesh.data = devices     # exactly the preset's devices: a mismatch stops at start
   # Memory for compute (module docstring); scanned blocks are also faster to compile.
   config.model.scan_blocks = True
   config.model.remat = model_variants.REMAT_PARTS

@@ -10,7 +10,9 @@ The base config has these sections (each documented where it is built):
   data           drivemvs_jax.data.config.default_data_config
   loss           drivemvs_jax.losses.default_loss_config
   optim          drivemvs_jax.train.optim.default_optim_config
-  train, mesh, sharding_rules, eval, resume / init_from / init_dont_load   (below)
+  train, distributed, mesh, sharding_rules, eval, resume / init_from / init_dont_load (below)
+
+`hardware_batch` is the rule that fits a paper's global batch to a data-parallel device count.
 """
 
 from __future__ import annotations
@@ -60,6 +62,35 @@ def parse_arg(arg: str | None, **defaults: Any) -> ml_collections.ConfigDict:
   return out
 
 
+def hardware_batch(paper_batch: int, devices: int, *, batch: int = 0,
+                   per_device_batch: int = 0, where: str = "config") -> int:
+  """The global batch on `devices` data-parallel devices (a hardware preset's rule).
+
+  `per_device_batch` > 0: that many clips per device (global = per_device_batch * devices).
+  `batch` > 0: exactly that global batch, which must divide over the devices. Neither: the
+  paper's batch where it divides over the devices, else rounded up to the next multiple of
+  `devices` (never fewer clips than the paper; every device gets the same number). Errors are
+  one line naming `where`'s arguments.
+  """
+  if devices <= 0:
+    raise ValueError(f"{where}: expected a positive device count, found {devices}")
+  if batch and per_device_batch:
+    raise ValueError(f"{where}: batch={batch} and per_device_batch={per_device_batch} both "
+                     "set; give one (global = per_device_batch x devices)")
+  if per_device_batch < 0 or batch < 0:
+    raise ValueError(f"{where}: batch and per_device_batch must be positive, found "
+                     f"batch={batch}, per_device_batch={per_device_batch}")
+  if per_device_batch:
+    return per_device_batch * devices
+  if batch:
+    if batch % devices:
+      raise ValueError(f"{where}: batch={batch} does not divide over {devices} devices; use a "
+                       f"multiple of {devices}, per_device_batch=N, or no batch (the paper's "
+                       f"{paper_batch} rounded up: {-(-paper_batch // devices) * devices})")
+    return batch
+  return -(-paper_batch // devices) * devices
+
+
 def base_config(*, variant: str, image_hw: tuple[int, int], frames: int, sources: int,
                 batch_size: int, num_steps: int) -> ml_collections.ConfigDict:
   """The full training/evaluation config of one model variant at one input size."""
@@ -99,6 +130,13 @@ def base_config(*, variant: str, image_hw: tuple[int, int], frames: int, sources
   config.train.check_finite_every = 1    # NaN/Inf guard period (steps)
   config.train.async_checkpoints = True
   config.train.eval_seed = 0
+
+  # Processes (drivemvs_jax/train/sharding.py, initialize_distributed): 'auto' lets
+  # jax.distributed.initialize detect the cluster (SLURM, Open MPI, TPU VM, GKE, JAX_* variables)
+  # and stays one process only where JAX finds none; 'on' requires a cluster; 'off' never
+  # initialises. The timeout is how long a process waits for the others to join.
+  config.distributed = "auto"
+  config.distributed_timeout_s = sharding.DEFAULT_DISTRIBUTED_TIMEOUT_S
 
   # Mesh axes (data, fsdp, tensor); -1 fills with the remaining devices. The default is pure
   # data parallelism; fsdp > 1 shards parameters and optimiser state.

@@ -102,6 +102,47 @@ def test_parse_arg_types_and_errors():
     config_lib.parse_arg("nope=1", steps=1)
 
 
+@pytest.mark.parametrize("arg,batch,devices,processes", [
+    (None, 6, None, 1),                      # no preset: the paper's 6, mesh fills the devices
+    ("gpus=4", 8, 4, 1), ("gpus=8", 8, 8, 2),   # 6 rounded up to a multiple of the devices
+    ("tpu=v4-8", 8, 4, 1), ("tpu=v5e-16", 16, 16, 4),
+    ("gpus=4,per_device_batch=3", 12, 4, 1), ("gpus=8,batch=16", 16, 8, 1),
+    ("synthetic,tpu=v5e-16,per_device_batch=1", 16, 16, 4),
+])
+def test_full_config_hardware_presets(arg, batch, devices, processes):
+  """Presets set the global batch by the rule and an exact data-parallel mesh, which passes
+  the loop's start-of-run check on its own hardware and fails it on other device counts."""
+  from drivemvs_jax.train import sharding  # pylint: disable=g-import-not-at-top
+  c = load("configs/full.py", arg)
+  assert c.train.batch_size == c.data.batch_size == batch
+  assert (c.mesh.fsdp, c.mesh.tensor) == (1, 1)
+  assert c.mesh.data == (devices or -1)
+  assert c.distributed == "auto" and c.distributed_timeout_s == 300
+  n = devices or 2
+  assert sharding.check_layout(c.mesh, c.train.batch_size, num_devices=n,
+                               process_count=processes) == (n, 1, 1)
+  if devices:
+    with pytest.raises(sharding.LayoutError, match=f"product {devices} != {2 * devices} "
+                       "devices; set --config.mesh.data"):
+      sharding.check_layout(c.mesh, c.train.batch_size, num_devices=2 * devices,
+                            process_count=1)
+
+
+@pytest.mark.parametrize("arg,match", [
+    ("gpus=4,batch=6", r"^configs/full.py: batch=6 does not divide over 4 devices; use a "
+                       r"multiple of 4, per_device_batch=N, or no batch \(the paper's 6 "
+                       r"rounded up: 8\)$"),
+    ("tpu=v3-8", r"^configs/full.py: tpu='v3-8' unknown; known: v4-8, v5e-16"),
+    ("gpus=4,tpu=v4-8", r"^configs/full.py: gpus=4 and tpu='v4-8' both set"),
+    ("per_device_batch=2", r"^configs/full.py: per_device_batch=2 needs a device count"),
+    ("gpus=4,batch=8,per_device_batch=2", r"^configs/full.py: batch=8 and per_device_batch=2 "
+                                          r"both set"),
+])
+def test_full_config_preset_errors(arg, match):
+  with pytest.raises(ValueError, match=match):
+    load("configs/full.py", arg)
+
+
 def test_full_config_names_the_missing_dataset_folder(tmp_path):
   c = load("configs/full.py", f"root={tmp_path}/drivemvs")
   assert c.data.sources.vkitti2.root == f"{tmp_path}/drivemvs/vkitti2"

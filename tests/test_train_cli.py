@@ -64,7 +64,9 @@ def test_train_py_keeps_the_traceback_of_an_internal_error(tmp_path):
 
 
 def test_train_py_full_config_without_data_root_names_the_flag(tmp_path):
-  proc = _train("--config", ROOT / "configs" / "full.py", "--workdir", tmp_path / "w")
+  # The conftest's 8 host devices: the paper's batch 6 would stop at the layout check first.
+  proc = _train("--config", ROOT / "configs" / "full.py", "--workdir", tmp_path / "w",
+                "--config.train.batch_size=8")
   assert proc.returncode == 2, proc.stderr[-3000:]
   assert "Traceback" not in proc.stderr
   # The first source in name order is mvssynth; its root is data_root ('') + '/mvssynth'.
@@ -73,3 +75,17 @@ def test_train_py_full_config_without_data_root_names_the_flag(tmp_path):
       "--config.data_root to the folder holding tartanair/, tartanground/, vkitti2/, "
       "mvssynth/"), proc.stderr[-3000:]
   assert not (tmp_path / "w" / "checkpoints").exists()
+
+
+def test_train_py_names_the_mesh_that_does_not_fit_the_devices(tmp_path):
+  """A fresh process: `distributed=auto` runs the real jax.distributed.initialize(), finds no
+  cluster, and the mesh check stops the run before data or model exist."""
+  proc = _train("--config", ROOT / "configs" / "tiny.py", "--workdir", tmp_path / "w",
+                "--config.mesh.data=3")
+  assert proc.returncode == 2, proc.stderr[-3000:]
+  assert "Traceback" not in proc.stderr
+  assert _last_line(proc) == (
+      "train.py: error: --config.mesh {'data': 3, 'fsdp': 1, 'tensor': 1}: product 3 != 8 "
+      "devices; set --config.mesh.data / fsdp / tensor to multiply to 8, or one of them to -1"
+      ), proc.stderr[-3000:]
+  assert not (tmp_path / "w" / "config.json").exists()

@@ -1,8 +1,8 @@
 """The training loop: `train_and_evaluate(config, workdir)`, one readable function.
 
-Sections (big_vision style): logging -> distributed init -> mesh -> data -> model, optimizer,
-shardings and train step (`builder.build_training`) -> resume -> evals -> loop. Everything the
-loop writes lives in the workdir:
+Sections (big_vision style): logging -> distributed init (`config.distributed`) -> mesh and
+batch checks -> data -> model, optimizer, shardings and train step (`builder.build_training`)
+-> resume -> evals -> loop. Everything the loop writes lives in the workdir:
 
   W/config.json                the config of the run
   W/metrics.jsonl              one JSON object per logged step (train) or eval
@@ -15,7 +15,7 @@ the same per-step keys (`fold_in(state.rng, step)`), the same losses.
 
 Config keys read beyond the base schema (with defaults): `train.compilation_cache_dir` (''),
 `train.fsdp_min_size` (1024), `train.check_finite_every` (1), `train.async_checkpoints` (True),
-`train.eval_seed` (0).
+`train.eval_seed` (0), `distributed` ('auto'), `distributed_timeout_s` (300).
 """
 
 from __future__ import annotations
@@ -112,14 +112,20 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
     jax.config.update("jax_persistent_cache_min_entry_size_bytes", -1)
 
   # ------------------------------------------------------------------ distributed init
-  process_index, process_count = sharding_lib.initialize_distributed()
-  _log.info("process %d of %d, %d local / %d global devices (%s)", process_index,
-            process_count, jax.local_device_count(), jax.device_count(), jax.default_backend())
-  ckpt_lib.write_config(workdir, config)
+  process_index, process_count = sharding_lib.initialize_distributed(
+      str(config.get("distributed", "auto")),
+      config.get("distributed_timeout_s", sharding_lib.DEFAULT_DISTRIBUTED_TIMEOUT_S))
+  _log.info("%s", sharding_lib.describe_layout())
 
   # -------------------------------------------------------------------------------- mesh
+  # Mesh vs devices and global batch vs (processes, batch axes) first: a layout mistake is
+  # reported in seconds, not after the data pipeline and the model's init.
+  sharding_lib.check_layout(config.mesh, tcfg.batch_size, num_devices=jax.device_count(),
+                            process_count=process_count)
+  ckpt_lib.write_config(workdir, config)
   mesh = sharding_lib.make_mesh(config.mesh)
-  _log.info("mesh %s", dict(mesh.shape))
+  _log.info("mesh %s, global batch %d (%d per process)", dict(mesh.shape),
+            int(tcfg.batch_size), int(tcfg.batch_size) // process_count)
 
   # -------------------------------------------------------------------------------- data
   data_cfg = copy.deepcopy(config.data)

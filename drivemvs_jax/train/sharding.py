@@ -15,6 +15,10 @@ jax default `Explicit` rejects FSDP-sharded dots at trace time). How a leaf is s
 With the default mesh (fsdp = tensor = 1) every parameter is replicated and the batch is split
 over 'data': plain data parallelism.
 
+Processes: `initialize_distributed` (config.distributed = auto | on | off) lets
+`jax.distributed.initialize` detect the cluster; `check_layout` checks mesh and global batch
+against the devices and processes before anything else is built.
+
 Batches: each process hands its local numpy batch to `shard_batch`, which builds global arrays
 with `jax.make_array_from_process_local_data`, the batch axis split over ('data', 'fsdp').
 """
@@ -24,6 +28,7 @@ from __future__ import annotations
 import logging
 import math
 import os
+import socket
 from typing import Any, Callable, Mapping, Sequence
 
 import flax.linen as nn
@@ -57,13 +62,29 @@ _log = logging.getLogger(__name__)
 # Distributed initialisation and mesh
 # ------------------------------------------------------------------------------------------
 
+DISTRIBUTED_MODES = ("auto", "on", "off")
+DEFAULT_DISTRIBUTED_TIMEOUT_S = 300    # jax.distributed.initialize's own default
+
+# What `jax.distributed.initialize()` raises when neither its arguments, JAX_COORDINATOR_ADDRESS
+# nor any cluster it knows (Open MPI, SLURM, GCE/GKE TPU, Kubernetes; mpi4py is opt-in) gives a
+# coordinator: JAX's own "not a cluster" outcome (jax/_src/distributed.py, State.initialize,
+# jax 0.10.2), raised before anything is set up. tests/train/test_distributed.py runs the real
+# call in a cluster-free environment, so a JAX release that words it differently fails there
+# rather than on a cluster.
+_JAX_NOT_A_CLUSTER = "coordinator_address should be defined"
+
+
+class LayoutError(ValueError):
+  """The distributed, mesh or batch settings do not fit the processes and devices found (or
+  each other). The message is one line naming the flag or variable to change."""
+
 
 def _env_int(name: str) -> int | None:
   value = os.environ.get(name, "")
   try:
     return int(value) if value else None
   except ValueError as e:
-    raise ValueError(f"environment variable {name}={value!r} is not an integer") from e
+    raise LayoutError(f"environment variable {name}={value!r}: expected an integer") from e
 
 
 def _distributed_is_initialized() -> bool:
@@ -74,39 +95,109 @@ def _distributed_is_initialized() -> bool:
   return distributed.global_state.client is not None
 
 
-def initialize_distributed() -> tuple[int, int]:
-  """`jax.distributed.initialize` when the environment describes several processes.
+def _backends_initialized() -> bool:
+  """Whether this process already created its XLA backends (jax.devices(), a computation):
+  after that `jax.distributed.initialize` refuses to run."""
+  from jax._src import xla_bridge  # pylint: disable=g-import-not-at-top
+  return xla_bridge.backends_are_initialized()
 
-  Explicit: `JAX_COORDINATOR_ADDRESS` (host:port), `JAX_NUM_PROCESSES`, `JAX_PROCESS_ID`
-  (optionally `JAX_LOCAL_DEVICE_IDS`, comma-separated). Cluster auto-detection (SLURM, Open
-  MPI, multi-host TPU) when one of those launchers says there is more than one process.
-  Otherwise nothing is done (a single process). Safe to call twice.
+
+def _explicit_env() -> dict[str, Any]:
+  """`jax.distributed.initialize` arguments from JAX_NUM_PROCESSES > 1 (JAX itself reads only
+  JAX_COORDINATOR_ADDRESS and JAX_LOCAL_DEVICE_IDS), else {} (JAX detects the cluster)."""
+  num = _env_int("JAX_NUM_PROCESSES")
+  if num is None or num <= 1:
+    return {}
+  addr = os.environ.get("JAX_COORDINATOR_ADDRESS", "")
+  pid = _env_int("JAX_PROCESS_ID")
+  if not addr or pid is None:
+    raise LayoutError(f"JAX_NUM_PROCESSES={num} needs JAX_COORDINATOR_ADDRESS (host:port) and "
+                      f"JAX_PROCESS_ID; found address={addr!r}, process id={pid!r}")
+  kw: dict[str, Any] = dict(coordinator_address=addr, num_processes=num, process_id=pid)
+  local = os.environ.get("JAX_LOCAL_DEVICE_IDS", "")
+  if local:
+    try:
+      kw["local_device_ids"] = [int(i) for i in local.split(",")]
+    except ValueError as e:
+      raise LayoutError(f"JAX_LOCAL_DEVICE_IDS={local!r}: expected comma-separated "
+                        "integers") from e
+  return kw
+
+
+def initialize_distributed(mode: str = "auto",
+                           timeout_s: int = DEFAULT_DISTRIBUTED_TIMEOUT_S) -> tuple[int, int]:
+  """Joins this process to its cluster with `jax.distributed.initialize` (config.distributed).
+
+  Modes:
+    auto  `jax.distributed.initialize()` detects the cluster itself (Open MPI, SLURM, TPU VM
+          metadata, GKE, Kubernetes, JAX_COORDINATOR_ADDRESS); only JAX's own "not a cluster"
+          outcome falls back to one process. Explicit variables take precedence:
+          JAX_NUM_PROCESSES > 1 with JAX_COORDINATOR_ADDRESS (host:port) and JAX_PROCESS_ID
+          (optionally JAX_LOCAL_DEVICE_IDS, comma-separated).
+    on    the same, but finding no cluster is an error.
+    off   never initialises: one process.
+  `timeout_s` is `initialization_timeout` (how long to wait for the other processes). Safe to
+  call twice. A process whose JAX backends already exist (something queried the devices
+  first) cannot join a cluster: an error unless `auto` found no explicit variables, where it
+  stays one process with a warning (in-process tests).
 
   Returns:
     (process_index, process_count).
   """
+  if mode not in DISTRIBUTED_MODES:
+    raise LayoutError(f"--config.distributed={mode!r}: expected one of 'auto', 'on', 'off'")
+  try:
+    timeout = int(timeout_s)
+  except (TypeError, ValueError):
+    timeout = 0
+  if timeout <= 0 or timeout != timeout_s or isinstance(timeout_s, bool):
+    raise LayoutError(f"--config.distributed_timeout_s={timeout_s!r}: expected a positive "
+                      "whole number of seconds")
   if _distributed_is_initialized():
     return jax.process_index(), jax.process_count()
-  num = _env_int("JAX_NUM_PROCESSES")
-  addr = os.environ.get("JAX_COORDINATOR_ADDRESS", "")
-  if num is not None and num > 1:
-    pid = _env_int("JAX_PROCESS_ID")
-    if not addr or pid is None:
-      raise ValueError("JAX_NUM_PROCESSES > 1 needs JAX_COORDINATOR_ADDRESS (host:port) and "
-                       f"JAX_PROCESS_ID; found address={addr!r}, process id={pid!r}")
-    local = os.environ.get("JAX_LOCAL_DEVICE_IDS", "")
-    kw = {}
-    if local:
-      kw["local_device_ids"] = [int(i) for i in local.split(",")]
-    _log.info("jax.distributed.initialize(%s, num_processes=%d, process_id=%d)", addr, num,
-              pid)
-    jax.distributed.initialize(coordinator_address=addr, num_processes=num, process_id=pid,
-                               **kw)
-  elif any((_env_int(k) or 0) > 1 for k in ("SLURM_NTASKS", "OMPI_COMM_WORLD_SIZE")) or (
-      "," in os.environ.get("TPU_WORKER_HOSTNAMES", "")):
-    _log.info("jax.distributed.initialize() with cluster auto-detection")
-    jax.distributed.initialize()
+  if mode == "off":
+    if (_env_int("JAX_NUM_PROCESSES") or 0) > 1:
+      _log.warning("config.distributed='off': ignoring JAX_NUM_PROCESSES=%s",
+                   os.environ["JAX_NUM_PROCESSES"])
+    _log.info("config.distributed='off': one process, jax.distributed not initialised")
+    return jax.process_index(), jax.process_count()
+  kwargs = _explicit_env()
+  how = "the JAX_* variables" if kwargs else "JAX's cluster auto-detection"
+  if _backends_initialized():
+    if mode == "on" or kwargs:
+      raise LayoutError(f"--config.distributed={mode!r} with {how}: JAX's backends were "
+                        "already initialised in this process (devices queried or a "
+                        "computation run before the loop), so jax.distributed.initialize "
+                        "cannot run; start the loop before touching JAX")
+    _log.warning("config.distributed='auto': JAX's backends already exist in this process, "
+                 "jax.distributed.initialize cannot run; continuing as one process")
+    return jax.process_index(), jax.process_count()
+  _log.info("jax.distributed.initialize via %s%s (initialization_timeout %d s)", how,
+            f" ({kwargs})" if kwargs else "", timeout)
+  try:
+    jax.distributed.initialize(**kwargs, initialization_timeout=timeout)
+  except ValueError as e:
+    if _JAX_NOT_A_CLUSTER not in str(e):
+      raise LayoutError(f"jax.distributed.initialize: {e} (set JAX_COORDINATOR_ADDRESS, "
+                        "JAX_NUM_PROCESSES and JAX_PROCESS_ID together, or launch under "
+                        "SLURM / Open MPI / a TPU VM; --config.distributed=off for one "
+                        "process)") from e
+    if mode == "on":
+      raise LayoutError("--config.distributed='on': jax.distributed.initialize found no "
+                        "cluster (no Open MPI, SLURM, TPU VM, GKE or Kubernetes environment, "
+                        "no JAX_COORDINATOR_ADDRESS); launch under one, set the JAX_* "
+                        "variables, or use --config.distributed=auto") from e
+    _log.info("jax.distributed.initialize found no cluster: one process")
   return jax.process_index(), jax.process_count()
+
+
+def describe_layout() -> str:
+  """This process, its devices and the global devices, on one line (start-of-run log)."""
+  local = jax.local_devices()
+  kinds = ", ".join(sorted({d.device_kind for d in local}))
+  return (f"process {jax.process_index()} of {jax.process_count()} on {socket.gethostname()}: "
+          f"{len(local)} local / {jax.device_count()} global {jax.default_backend()} devices "
+          f"({kinds}), local device ids {[d.id for d in local]}")
 
 
 def mesh_shape(mesh_cfg: Mapping[str, int], num_devices: int) -> tuple[int, int, int]:
@@ -117,23 +208,59 @@ def mesh_shape(mesh_cfg: Mapping[str, int], num_devices: int) -> tuple[int, int,
     try:
       sizes.append(int(value))
     except (TypeError, ValueError) as e:
-      raise ValueError(f"mesh.{name}: expected an int, found {value!r}") from e
+      raise LayoutError(f"--config.mesh.{name}={value!r}: expected an int") from e
+  named = dict(zip(MESH_AXES, sizes))
   fill = [i for i, s in enumerate(sizes) if s == -1]
   if len(fill) > 1:
-    raise ValueError(f"mesh: at most one axis may be -1, found {dict(zip(MESH_AXES, sizes))}")
+    raise LayoutError(f"--config.mesh: at most one axis may be -1, found {named}")
   if any(s == 0 or s < -1 for s in sizes):
-    raise ValueError(f"mesh: sizes must be positive or -1, found "
-                     f"{dict(zip(MESH_AXES, sizes))}")
+    raise LayoutError(f"--config.mesh: sizes must be positive or -1, found {named}")
   if fill:
     rest = math.prod(s for s in sizes if s != -1)
     if num_devices % rest:
-      raise ValueError(f"mesh {dict(zip(MESH_AXES, sizes))}: {num_devices} devices are not "
-                       f"divisible by the fixed axes' product {rest}")
+      raise LayoutError(f"--config.mesh {named}: {num_devices} devices are not divisible by "
+                        f"the fixed axes' product {rest}; change --config.mesh.*")
     sizes[fill[0]] = num_devices // rest
   if math.prod(sizes) != num_devices:
-    raise ValueError(f"mesh {dict(zip(MESH_AXES, sizes))}: product {math.prod(sizes)} != "
-                     f"{num_devices} devices (use -1 on one axis to fill)")
+    raise LayoutError(f"--config.mesh {named}: product {math.prod(sizes)} != {num_devices} "
+                      f"devices; set --config.mesh.data / fsdp / tensor to multiply to "
+                      f"{num_devices}, or one of them to -1")
   return tuple(sizes)
+
+
+def check_layout(mesh_cfg: Mapping[str, int], batch_size: Any, *, num_devices: int,
+                 process_count: int) -> tuple[int, int, int]:
+  """The mesh sizes, after checking that mesh and global batch fit the devices and processes.
+
+  The loop calls this first, before data and model exist. Rules: data * fsdp * tensor =
+  devices (`mesh_shape`); the global batch divides over the batch axes data * fsdp (one slice
+  per device group); data * fsdp is a multiple of the process count, since every process reads
+  its own slice of the batch (so the global batch divides over the processes too).
+
+  Returns:
+    (data, fsdp, tensor).
+
+  Raises:
+    LayoutError: one line naming `--config.mesh.*` or `--config.train.batch_size`.
+  """
+  sizes = mesh_shape(mesh_cfg, num_devices)
+  data, fsdp, _ = sizes
+  dp = data * fsdp
+  if isinstance(batch_size, bool) or not isinstance(batch_size, (int, np.integer)) or (
+      batch_size <= 0):
+    raise LayoutError(f"--config.train.batch_size={batch_size!r}: expected a positive int "
+                      "(the global batch over all processes and devices)")
+  if batch_size % dp:
+    raise LayoutError(f"--config.train.batch_size={batch_size} does not divide over the mesh's "
+                      f"batch axes data x fsdp = {data} x {fsdp} = {dp}; use a multiple of "
+                      f"{dp} (e.g. {-(-batch_size // dp) * dp}) or change --config.mesh.data / "
+                      "--config.mesh.fsdp")
+  if dp % process_count:
+    raise LayoutError(f"--config.mesh.data x --config.mesh.fsdp = {data} x {fsdp} = {dp} is no "
+                      f"multiple of the {process_count} processes: each process reads its own "
+                      "slice of the batch, so the batch axes must span every process (move "
+                      "devices from --config.mesh.tensor to data or fsdp)")
+  return sizes
 
 
 def make_mesh(mesh_cfg: Mapping[str, int], devices: Sequence[Any] | None = None) -> Mesh:
