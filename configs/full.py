@@ -37,8 +37,7 @@ train step at T=4, batch 1, 640x480 is 21.4 GB on the CPU backend (71 GB without
 the step is ~1/3 cheaper without recomputation.
 """
 
-from drivemvs_jax.config_lib import base_config, hardware_batch, parse_arg
-from drivemvs_jax.data import config as data_config
+from drivemvs_jax.config_lib import base_config, dataset_sources, hardware_batch, parse_arg
 from drivemvs_jax.models import variants as model_variants
 
 PAPER_SOURCES = ("tartanair", "tartanground", "vkitti2", "mvssynth")
@@ -97,11 +96,5 @@ def get_config(arg=None):
     config.data.sources.synthetic.prompt = "synthesize"
   else:
     # Roots follow `--config.data_root` lazily (FieldReference), so one flag moves them all.
-    config.data.sources = {}
-    for name in PAPER_SOURCES:
-      source = data_config.source_config(name, weight=1.0, prompt="synthesize")
-      source.root = config.get_ref("data_root") + f"/{name}"
-      source.root_hint = ("set --config.data_root to the folder holding "
-                          + ", ".join(f"{n}/" for n in PAPER_SOURCES))
-      config.data.sources[name] = source
+    config.data.sources = dataset_sources(config, PAPER_SOURCES)
   return config

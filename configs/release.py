@@ -26,8 +26,7 @@ plus `steps=N`, `batch=B`.
 
 import ml_collections
 
-from drivemvs_jax.config_lib import ablation_config, base_config, parse_arg
-from drivemvs_jax.data import config as data_config
+from drivemvs_jax.config_lib import ablation_config, base_config, dataset_sources, parse_arg
 from drivemvs_jax.models import variants
 
 RELEASE_SOURCES = ("vkitti2", "mvssynth")  # the release's training mixture (RELEASE §8.1)
@@ -78,13 +77,7 @@ def get_config(arg=None):
       config.data.sources.synthetic.image_hw = (480, 640)
       config.data.sources.synthetic.prompt = "synthesize"
     else:
-      config.data.sources = {}
-      for name in RELEASE_SOURCES:
-        source = data_config.source_config(name, weight=1.0, prompt="synthesize")
-        source.root = config.get_ref("data_root") + f"/{name}"
-        source.root_hint = ("set --config.data_root to the folder holding "
-                            + ", ".join(f"{n}/" for n in RELEASE_SOURCES))
-        config.data.sources[name] = source
+      config.data.sources = dataset_sources(config, RELEASE_SOURCES)
   elif args.size == "tiny":
     # configs/tiny.py with the release's model: the same data, schedules and budget.
     tiny_args = f"steps={args.steps or 2000},batch={args.batch or 2}"

@@ -18,7 +18,7 @@ The base config has these sections (each documented where it is built):
 from __future__ import annotations
 
 import ast
-from typing import Any
+from typing import Any, Sequence
 
 import ml_collections
 
@@ -179,3 +179,18 @@ def ablation_config(arg: str | None, switch) -> ml_collections.ConfigDict:
   config = module.get_config(",".join(items) or None)
   switch(config)
   return config
+
+
+def dataset_sources(config: ml_collections.ConfigDict, names: Sequence[str],
+                    prompt: str = "synthesize") -> ml_collections.ConfigDict:
+  """Sources `names` (readers of the same name), equally weighted, under
+  `config.data_root/<name>`: the roots follow `--config.data_root` lazily (FieldReference), so
+  one flag moves them all, and a missing root names that flag."""
+  sources = ml_collections.ConfigDict()
+  hint = "set --config.data_root to the folder holding " + ", ".join(f"{n}/" for n in names)
+  for name in names:
+    source = data_config.source_config(name, weight=1.0, prompt=prompt)
+    source.root = config.get_ref("data_root") + f"/{name}"
+    source.root_hint = hint
+    sources[name] = source
+  return sources

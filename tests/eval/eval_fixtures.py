@@ -27,6 +27,20 @@ def exported_clip(tmp_path_factory) -> pathlib.Path:
   return clip
 
 
+def clips_eval_config(clip: pathlib.Path, num_pictures: int):
+  """An evaluation config whose `clips` suite (and sweeps) read the exported clip's folder,
+  prompts from its LiDAR at 16 beams, batches of 2."""
+  from drivemvs_jax import evaluate  # pylint: disable=g-import-not-at-top
+  cfg = evaluate.with_defaults(None)
+  cfg.eval.clips_dir = str(clip.parent)
+  cfg.eval.clips_prompt = "lidar"
+  cfg.eval.clips_beams = 16
+  cfg.eval.sweep_base = "clips"
+  cfg.eval.num_pictures = num_pictures
+  cfg.eval.batch_size = 2
+  return cfg
+
+
 def no_lidar_copy(clip: pathlib.Path, dst: pathlib.Path) -> pathlib.Path:
   """A copy of `clip` without lidar/ and cam_T_lidar.txt."""
   shutil.copytree(clip, dst, ignore=shutil.ignore_patterns("lidar", "cam_T_lidar.txt"))

@@ -32,14 +32,7 @@ def clip(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def config(clip):
-  cfg = evaluate.with_defaults(None)
-  cfg.eval.clips_dir = str(clip.parent)
-  cfg.eval.clips_prompt = "lidar"
-  cfg.eval.clips_beams = 16
-  cfg.eval.sweep_base = "clips"
-  cfg.eval.num_pictures = 0
-  cfg.eval.batch_size = 2
-  return cfg
+  return ef.clips_eval_config(clip, num_pictures=0)
 
 
 @pytest.fixture(scope="module")

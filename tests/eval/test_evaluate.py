@@ -24,14 +24,7 @@ def clip(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def config(clip):
-  cfg = evaluate.with_defaults(None)
-  cfg.eval.clips_dir = str(clip.parent)
-  cfg.eval.clips_prompt = "lidar"
-  cfg.eval.clips_beams = 16
-  cfg.eval.sweep_base = "clips"
-  cfg.eval.num_pictures = 2
-  cfg.eval.batch_size = 2
-  return cfg
+  return ef.clips_eval_config(clip, num_pictures=2)
 
 
 def _random_batch(rng, b=2, t=2, v=3, h=16, w=24):
