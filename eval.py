@@ -17,15 +17,15 @@ r"""Evaluates checkpoints and baselines on benchmark suites and robustness sweep
 workdir. Without `--suite` the config's `eval.suites` run. Suite names, config keys under
 `config.eval` (prompt_mode, depth_range, synthetic.gt, ...) and the output files are
 documented in `drivemvs_jax/evaluate.py`. A bad suite, baseline or eval switch value prints one
-line naming it and the choices (no traceback) and exits with status 2.
+line naming it and the choices (no traceback) and exits with status 2, as does a config field
+that does not exist (`--config.eval.nonexistent=1`).
 """
-
-import sys
 
 from absl import app
 from absl import flags
 from ml_collections import config_flags
 
+from drivemvs_jax import cli
 from drivemvs_jax import evaluate
 
 _CONFIG = config_flags.DEFINE_config_file(
@@ -48,9 +48,9 @@ def main(argv):
     evaluate.main(_CONFIG.value, _OUT.value, workdirs=_WORKDIR.value,
                   baselines=_BASELINE.value, suites=_SUITE.value, step=_STEP.value)
   except evaluate.EvalConfigError as e:
-    print(f"eval.py: error: {e}", file=sys.stderr)
-    sys.exit(2)
+    cli.usage_error("eval.py", e)
 
 
 if __name__ == "__main__":
-  app.run(main)
+  # A misspelt `--config.eval.x=v` fails inside absl's flag parsing, before main.
+  app.run(main, flags_parser=cli.config_flags_parser("eval.py"))

@@ -375,6 +375,19 @@ def test_eval_py_prints_a_bad_value_without_a_traceback(tmp_path):
   assert not (tmp_path / "o" / "metrics.json").exists()
 
 
+def test_eval_py_names_an_unknown_config_field(tmp_path):
+  proc = subprocess.run(
+      [sys.executable, str(ROOT / "eval.py"), "--config", str(ROOT / "configs" / "tiny.py"),
+       "--baseline", "constant", "--out", str(tmp_path / "o"),
+       "--config.eval.no_such_switch=1"], capture_output=True, text=True, cwd=ROOT,
+      timeout=300)
+  assert proc.returncode == 2, proc.stderr[-2000:]
+  assert "Traceback" not in proc.stderr
+  last = proc.stderr.strip().splitlines()[-1]
+  assert last.startswith("eval.py: error: --config.eval.no_such_switch"), last
+  assert not (tmp_path / "o").exists()
+
+
 def test_host_heuristic_equals_the_models_jnp_heuristic():
   """data/depth_ranges' numpy heuristic (used in data workers) is models/depth_range's."""
   from drivemvs_jax.models import depth_range as model_depth_range  # pylint: disable=g-import-not-at-top
