@@ -17,7 +17,8 @@ Layout conversions (PyTorch -> Flax, channels-last):
 * LayerNorm / GroupNorm / BatchNorm `weight` -> `scale`; BatchNorm running statistics go to
   the `batch_stats` collection as `mean` / `var`.
 
-Files: `.safetensors` and `.npz` are read with numpy only. `.pth` / `.pt` / `.ckpt` need torch
+Files: `.safetensors` and `.npz` are read with numpy only. `.pth` / `.pth.tar` / `.pt` / `.ckpt`
+/ `.bin` need torch
 (`pip install drivemvs_jax[torch]`); Lightning checkpoints keep the weights under
 `state_dict`, which is unwrapped.
 """
@@ -39,7 +40,14 @@ import numpy as np
 StateDict = dict[str, np.ndarray]
 PathLike = str | os.PathLike
 
-_TORCH_SUFFIXES = (".pth", ".pt", ".ckpt", ".bin")
+_TORCH_SUFFIXES = (".pth", ".pt", ".ckpt", ".bin", ".pth.tar")
+
+
+def _weights_suffix(path: pathlib.Path) -> str:
+  """The format suffix of a weights file: `.pth.tar` (torch.save under the name the
+  anti-aliased ResNet-18 and other ImageNet checkpoints use) or the last suffix, lower case."""
+  name = path.name.lower()
+  return ".pth.tar" if name.endswith(".pth.tar") else path.suffix.lower()
 
 
 # ------------------------------------------------------------------------------------------
@@ -83,7 +91,7 @@ def _load_torch(path: pathlib.Path) -> Mapping[str, Any]:
     import torch  # pylint: disable=g-import-not-at-top
   except ImportError as e:
     raise ImportError(
-        f"Reading '{path}' ({path.suffix}) needs PyTorch. Install it with "
+        f"Reading '{path}' ({_weights_suffix(path)}) needs PyTorch. Install it with "
         "`pip install drivemvs_jax[torch]`, or export the weights to .safetensors/.npz "
         "on a machine that has torch.") from e
   try:
@@ -165,8 +173,8 @@ def load_state_dict(path: PathLike) -> StateDict:
   """Loads a flat PyTorch state dict as numpy arrays (floating tensors as float32).
 
   Args:
-    path: a `.safetensors`, `.npz`, or torch `.pth`/`.pt`/`.ckpt`/`.bin` file. Lightning
-      checkpoints (`{"state_dict": ...}`) are unwrapped.
+    path: a `.safetensors`, `.npz`, or torch `.pth`/`.pth.tar`/`.pt`/`.ckpt`/`.bin` file.
+      Lightning checkpoints (`{"state_dict": ...}`) are unwrapped.
 
   Returns:
     {name: array} with the original PyTorch key names.
@@ -174,7 +182,7 @@ def load_state_dict(path: PathLike) -> StateDict:
   path = pathlib.Path(path)
   if not path.is_file():
     raise FileNotFoundError(f"weights file not found: {path}")
-  suffix = path.suffix.lower()
+  suffix = _weights_suffix(path)
   if suffix in _EXPECTED_CONTENT:
     raw = _load_numpy_weights(path, suffix)
   elif suffix in _TORCH_SUFFIXES:

@@ -10,12 +10,19 @@ Layout of one clip directory::
   CLIP/lidar/000000.npy   optional float32 [P,3|4] points (x y z [intensity]) in the LiDAR frame
   CLIP/cam_T_lidar.txt    required with lidar/: 3x4 row-major
   CLIP/depth/000000.png   optional ground truth: uint16, metres * depth_scale, 0 = invalid
+  CLIP/prompt/000000.png  optional sparse prompt depth already in this camera's image (e.g. LiDAR
+                          projected by the user's own tools): uint16, metres * depth_scale,
+                          0 = no return; the prompts come from it instead of lidar/ (which may
+                          still be there, e.g. for gt='lidar'); beam downsampling needs lidar/
   CLIP/sky/000000.png     optional 8-bit mask (nonzero = sky)
   CLIP/conditions.json    optional tags: {"frames": [tag per frame]} (a bare list or a single
                           string for the whole clip are accepted too)
 
-Text files accept blank lines and '#' comments. Frame files are named by the zero-padded frame
-index (6 digits). `read_clip` validates the structure eagerly and decodes frames lazily;
+Text files accept blank lines and '#' comments. `write_clip_text` (the importers' writer,
+`drivemvs_jax.data.make_clip`) stores numbers in their shortest round-trip form, so a clip
+written from values read from another clip holds the same float64 values; `write_clip` keeps 9
+significant digits. Frame files are named by the zero-padded frame index (6 digits).
+`read_clip` validates the structure eagerly and decodes frames lazily;
 `validate_clip(..., check_files=True)` additionally decodes every file; so does the command line:
 
   python -m drivemvs_jax.data.clip_folder --check CLIP   # one line: a summary, or the problem
@@ -197,6 +204,34 @@ def read_rgb_image(path: pathlib.Path | str) -> np.ndarray:
   raise ClipFormatError(f"{path}: expected 1, 3 or 4 channels, found {img.shape[2]}.")
 
 
+def read_depth_png(path: pathlib.Path | str, depth_scale: float,
+                   image_hw: tuple[int, int] | None = None, what: str = "depth") -> np.ndarray:
+  """A uint16 depth PNG (metres * depth_scale, 0 invalid) as float32 [H,W] metres.
+
+  Args:
+    path: the PNG.
+    depth_scale: PNG value per metre.
+    image_hw: the size it must have (the clip's images), or None.
+    what: what the file holds, for messages ("depth", "prompt").
+  """
+  path = pathlib.Path(path)
+  if path.is_file():
+    _check_png_complete(path)
+  raw = _read_image_file(path, cv2.IMREAD_UNCHANGED)
+  if raw.dtype != np.uint16 or raw.ndim != 2:
+    raise ClipFormatError(f"{path}: expected a single-channel uint16 {what} PNG, found "
+                          f"dtype {raw.dtype} shape {raw.shape}.")
+  if image_hw is not None and raw.shape != tuple(image_hw):
+    raise ClipFormatError(f"{path}: {what} size {raw.shape} differs from image_size "
+                          f"{list(image_hw)}.")
+  return (raw.astype(np.float32) / np.float32(depth_scale)).astype(np.float32)
+
+
+def read_lidar_file(path: pathlib.Path | str) -> np.ndarray:
+  """LiDAR points float32 [P,3|4] of a .npy or KITTI .bin (float32 x y z i) file, checked."""
+  return _read_lidar_file(pathlib.Path(path))
+
+
 def _read_lidar_file(path: pathlib.Path) -> np.ndarray:
   if path.suffix.lower() == ".bin":
     raw = np.fromfile(str(path), dtype=np.float32)
@@ -252,6 +287,7 @@ class ClipSequence:
   depth_files: list[pathlib.Path] | None
   lidar_files: list[pathlib.Path] | None
   sky_files: list[pathlib.Path] | None
+  prompt_files: list[pathlib.Path] | None = None
 
   def __len__(self) -> int:
     return len(self.image_files)
@@ -271,6 +307,10 @@ class ClipSequence:
   @property
   def has_sky(self) -> bool:
     return self.sky_files is not None
+
+  @property
+  def has_prompt(self) -> bool:
+    return self.prompt_files is not None
 
   def _check_index(self, i: int) -> int:
     n = len(self)
@@ -292,16 +332,14 @@ class ClipSequence:
     i = self._check_index(i)
     if self.depth_files is None:
       raise KeyError(f"{self.root}: clip has no depth/.")
-    path = self.depth_files[i]
-    _check_png_complete(path)
-    raw = _read_image_file(path, cv2.IMREAD_UNCHANGED)
-    if raw.dtype != np.uint16 or raw.ndim != 2:
-      raise ClipFormatError(f"{path}: expected a single-channel uint16 depth PNG, found "
-                            f"dtype {raw.dtype} shape {raw.shape}.")
-    if raw.shape != self.image_hw:
-      raise ClipFormatError(f"{path}: depth size {raw.shape} differs from image_size "
-                            f"{list(self.image_hw)}.")
-    return (raw.astype(np.float32) / np.float32(self.depth_scale)).astype(np.float32)
+    return read_depth_png(self.depth_files[i], self.depth_scale, self.image_hw, "depth")
+
+  def prompt(self, i: int) -> np.ndarray:
+    """Sparse prompt depth float32 [H,W] metres (0 = no return) of frame i, from prompt/."""
+    i = self._check_index(i)
+    if self.prompt_files is None:
+      raise KeyError(f"{self.root}: clip has no prompt/.")
+    return read_depth_png(self.prompt_files[i], self.depth_scale, self.image_hw, "prompt")
 
   def sky(self, i: int) -> np.ndarray:
     """Sky mask bool [H,W] of frame i."""
@@ -330,7 +368,7 @@ class ClipSequence:
       dict with `image` uint8 [H,W,3] RGB, `K` float64 [3,3], `cam_T_world` float64 [4,4],
       `index` int, and when the clip has them: `depth` float32 [H,W] metres (0 invalid),
       `sky` bool [H,W], `lidar_points` float32 [P,3|4] (LiDAR frame), `cam_T_lidar` float64
-      [4,4], `condition` str.
+      [4,4], `prompt_depth` float32 [H,W] metres (0 = no return; prompt/), `condition` str.
     """
     i = self._check_index(i)
     out: dict[str, Any] = {
@@ -346,6 +384,8 @@ class ClipSequence:
     if self.lidar_files is not None:
       out["lidar_points"] = self.lidar(i)
       out["cam_T_lidar"] = self.cam_T_lidar.copy()
+    if self.prompt_files is not None:
+      out["prompt_depth"] = self.prompt(i)
     if self.conditions is not None:
       out["condition"] = self.conditions[i]
     return out
@@ -467,13 +507,17 @@ def read_clip(clip_dir: str | os.PathLike, check_files: bool = False) -> ClipSeq
   sky_files = None
   if (root / "sky").is_dir():
     sky_files = _check_frame_files(root / "sky", (".png",), num_frames, "sky")
+  prompt_files = None
+  if (root / "prompt").is_dir():
+    prompt_files = _check_frame_files(root / "prompt", (".png",), num_frames, "prompt")
 
   seq = ClipSequence(
       root=root, image_hw=image_hw, fps=float(meta.get("fps", 10.0)),
       depth_scale=float(meta.get("depth_scale", DEFAULT_DEPTH_SCALE)), K=K,
       cam_T_world=cam_T_world, cam_T_lidar=cam_T_lidar,
       conditions=_load_conditions(root, num_frames), metadata=meta, image_files=image_files,
-      depth_files=depth_files, lidar_files=lidar_files, sky_files=sky_files)
+      depth_files=depth_files, lidar_files=lidar_files, sky_files=sky_files,
+      prompt_files=prompt_files)
   # Always decode the first image: a wrong image_size is the most common authoring mistake.
   seq.image(0)
   if check_files:
@@ -507,7 +551,7 @@ def _remove_clip_files(root: pathlib.Path) -> None:
     if (root / name).is_file():
       (root / name).unlink()
   for sub, exts in (("images", IMAGE_EXTENSIONS), ("depth", (".png",)), ("sky", (".png",)),
-                    ("lidar", LIDAR_EXTENSIONS)):
+                    ("lidar", LIDAR_EXTENSIONS), ("prompt", (".png",))):
     if (root / sub).is_dir():
       for path in _list_frame_files(root / sub, exts).values():
         path.unlink()
@@ -527,7 +571,8 @@ def write_clip(out_dir: str | os.PathLike, frames: Iterable[Mapping[str, Any]], 
     frames: iterable of dicts with `image` uint8 [H,W,3] RGB (float in [0,1] accepted), `K`
       [3,3], `cam_T_world` [4,4]; optional `depth` float [H,W] metres (0 invalid), `sky` bool
       [H,W], `lidar_points` float32 [P,3|4] in the LiDAR frame (needs cam_T_lidar), `cam_T_lidar`
-      [4,4], `condition` str. Optional keys must be present in every frame or in none.
+      [4,4], `prompt_depth` float [H,W] metres (0 = no return; written to prompt/), `condition`
+      str. Optional keys must be present in every frame or in none.
     cam_T_lidar: [4,4] calibration; otherwise taken from the frames (must be equal in all).
     fps: frames per second.
     depth_scale: depth PNG value per metre; depths above 65535/depth_scale are stored as invalid.
@@ -558,7 +603,8 @@ def write_clip(out_dir: str | os.PathLike, frames: Iterable[Mapping[str, Any]], 
   num = 0
   for i, fr in enumerate(frames):
     name = _frame_name(i)
-    keys = {k for k in ("depth", "sky", "lidar_points", "condition") if fr.get(k) is not None}
+    keys = {k for k in ("depth", "sky", "lidar_points", "prompt_depth", "condition")
+            if fr.get(k) is not None}
     if optional_keys is None:
       optional_keys = keys
     elif keys != optional_keys:
@@ -587,18 +633,20 @@ def write_clip(out_dir: str | os.PathLike, frames: Iterable[Mapping[str, Any]], 
     cam_T_world = _as_pose(fr["cam_T_world"], f"frame {i} cam_T_world")
     pose_lines.append(_pose_to_row(cameras.invert_pose(cam_T_world)))
 
-    if "depth" in keys:
-      depth = np.asarray(fr["depth"], np.float64)
+    for key, sub in (("depth", "depth"), ("prompt_depth", "prompt")):
+      if key not in keys:
+        continue
+      depth = np.asarray(fr[key], np.float64)
       if depth.shape != image_hw:
-        raise ValueError(f"frame {i} depth: expected shape {image_hw}, found {depth.shape}.")
+        raise ValueError(f"frame {i} {key}: expected shape {image_hw}, found {depth.shape}.")
       valid = np.isfinite(depth) & (depth > 0)
       too_far = valid & (depth > max_depth)
       if too_far.any():
-        _log.warning("frame %d: %d depth values above %.1f m stored as invalid", i,
-                     int(too_far.sum()), max_depth)
+        _log.warning("frame %d: %d %s values above %.1f m stored as invalid", i,
+                     int(too_far.sum()), key, max_depth)
       raw = np.where(valid & ~too_far, np.round(depth * depth_scale), 0.0)
-      (root / "depth").mkdir(exist_ok=True)
-      cv2.imwrite(str(root / "depth" / (name + ".png")), raw.astype(np.uint16))
+      (root / sub).mkdir(exist_ok=True)
+      cv2.imwrite(str(root / sub / (name + ".png")), raw.astype(np.uint16))
     if "sky" in keys:
       sky = np.asarray(fr["sky"]).astype(bool)
       if sky.shape != image_hw:
@@ -649,6 +697,54 @@ def write_clip(out_dir: str | os.PathLike, frames: Iterable[Mapping[str, Any]], 
   return root
 
 
+def _number_text(value: float) -> str:
+  """Shortest text that reads back as the same float64 (`repr`), without numpy's wrapper."""
+  return repr(float(value))
+
+
+def write_clip_text(root: str | os.PathLike, *, image_hw: tuple[int, int], K: np.ndarray,
+                    world_T_cam: np.ndarray, cam_T_lidar: np.ndarray | None = None,
+                    fps: float = 10.0, depth_scale: float = DEFAULT_DEPTH_SCALE,
+                    metadata: Mapping[str, Any] | None = None) -> pathlib.Path:
+  """Writes a clip's text files around frame files already in place; clip.json last.
+
+  The importers (`drivemvs_jax.data.make_clip`) link or copy images/, lidar/, prompt/ and
+  depth/ themselves, then call this. Numbers are written losslessly (shortest round trip).
+
+  Args:
+    root: the clip directory (its frame folders filled).
+    image_hw: (H, W) of images/.
+    K: [F,3,3] or [3,3] intrinsics in pixels of images/ (one line when all frames share it).
+    world_T_cam: [F,4,4] (or [F,3,4]) camera-to-world poses, OpenCV camera, metres.
+    cam_T_lidar: [4,4] (or [3,4]) calibration, written when given (needed with lidar/).
+    fps: frames per second.
+    depth_scale: PNG value per metre of depth/ and prompt/.
+    metadata: extra clip.json fields (e.g. the importer and its inputs).
+
+  Returns:
+    The clip directory.
+  """
+  root = pathlib.Path(root)
+  poses = np.asarray(world_T_cam, np.float64)
+  num = poses.shape[0]
+  K = np.broadcast_to(np.asarray(K, np.float64), (num, 3, 3))
+  intr = np.stack([K[:, 0, 0], K[:, 1, 1], K[:, 0, 2], K[:, 1, 2]], axis=-1)
+  rows = intr[:1] if np.all(intr == intr[:1]) else intr
+  (root / "intrinsics.txt").write_text(
+      "".join(" ".join(map(_number_text, row)) + "\n" for row in rows))
+  (root / "poses.txt").write_text("".join(
+      " ".join(map(_number_text, pose[:3, :4].reshape(-1))) + "\n" for pose in poses))
+  if cam_T_lidar is not None:
+    calib = np.asarray(cam_T_lidar, np.float64)[:3, :4].reshape(-1)
+    (root / "cam_T_lidar.txt").write_text(" ".join(map(_number_text, calib)) + "\n")
+  meta = dict(metadata or {})
+  meta.update({"format": CLIP_FORMAT, "frames": int(num),
+               "image_size": [int(image_hw[0]), int(image_hw[1])], "fps": float(fps),
+               "depth_scale": float(depth_scale)})
+  (root / "clip.json").write_text(json.dumps(meta, indent=1, sort_keys=True))
+  return root
+
+
 # ----------------------------------------------------------------------------------------------
 # Command line.
 # ----------------------------------------------------------------------------------------------
@@ -656,8 +752,9 @@ def write_clip(out_dir: str | os.PathLike, frames: Iterable[Mapping[str, Any]], 
 
 def summary_line(seq: ClipSequence) -> str:
   """One line describing a validated clip: frames, size, rate and which optional parts it has."""
-  parts = [name for name, present in (("lidar", seq.has_lidar), ("depth", seq.has_depth),
-                                      ("sky", seq.has_sky),
+  parts = [name for name, present in (("lidar", seq.has_lidar),
+                                      ("prompt images", seq.has_prompt),
+                                      ("depth", seq.has_depth), ("sky", seq.has_sky),
                                       ("conditions", seq.conditions is not None)) if present]
   return (f"{seq.root}: ok: {len(seq)} frames, {seq.image_hw[0]}x{seq.image_hw[1]}, "
           f"{seq.fps:g} fps, {', '.join(parts) or 'images and poses only'}")

@@ -6,7 +6,8 @@ record, drawn by the pipeline), and draws its random numbers in a fixed order.
 A sample (one clip, no batch axis):
   images       [T,V,H,W,3] float32 in [0,1]      K            [T,V,3,3] float32
   cam_T_world  [T,V,4,4] float32                 view_valid   [T,V] bool
-  prompt       [T,V,H,W] float32 metres, 0 = invalid
+  prompt       [T,V,H,W] float32 metres, 0 = invalid (projected from each view's
+               `lidar_points`, or resampled from its `prompt_depth` image: crop_resize_sparse)
   depth_range  [2] float32                        depth        [T,H,W] float32 (reference GT)
   sky          [T,H,W] bool                       meta         dict of numpy scalars/arrays
 
@@ -74,6 +75,37 @@ def crop_resize(array: np.ndarray, box: tuple[int, int, int, int], out_hw: tuple
   src = crop.astype(np.uint8) if crop.dtype == bool else crop
   out = cv2.resize(src, (out_hw[1], out_hw[0]), interpolation=interp)
   return out.astype(bool) if crop.dtype == bool else out
+
+
+def crop_resize_sparse(depth: np.ndarray, box: tuple[int, int, int, int],
+                       out_hw: tuple[int, int]) -> np.ndarray:
+  """Crops and resizes a sparse depth image `[H,W]` (0 = invalid) as LiDAR points would be.
+
+  Every valid pixel is a return seen at its pixel centre: the centre (c + 0.5, r + 0.5) goes
+  through the crop and scale of `crop_resize_K` and lands in output pixel (floor(u), floor(v)),
+  the nearest return winning (`lidar.project_points_to_depth`'s rule). Projecting a sweep into
+  the input image and resampling it this way equals projecting it at the output resolution
+  whenever the output pixels are unions of input pixels (integer factors). Values are never
+  interpolated: every output value is one of the input's.
+
+  Returns:
+    [out_H, out_W] float32 metres, 0 where no return lands.
+  """
+  x0, y0, w, h = box
+  depth = np.asarray(depth, np.float32)
+  rows, cols = np.nonzero(depth[y0:y0 + h, x0:x0 + w] > 0)
+  z = depth[y0 + rows, x0 + cols]
+  out_h, out_w = int(out_hw[0]), int(out_hw[1])
+  out_rows = np.floor((rows + 0.5) * (out_h / h)).astype(np.int64)
+  out_cols = np.floor((cols + 0.5) * (out_w / w)).astype(np.int64)
+  out = np.zeros((out_h, out_w), np.float32)
+  linear = out_rows * out_w + out_cols
+  order = np.lexsort((z, linear))  # by pixel, then nearest first
+  linear, z = linear[order], z[order]
+  first = np.ones(linear.shape, bool)
+  first[1:] = linear[1:] != linear[:-1]
+  out.reshape(-1)[linear[first]] = z[first]
+  return out
 
 
 def crop_resize_K(K: np.ndarray, box: tuple[int, int, int, int], out_hw: tuple[int, int]
@@ -299,9 +331,25 @@ def apply_color_jiggle(image: np.ndarray, params: tuple[tuple[float, ...], np.nd
 
 def _prompt_for(frame: Frame, K: np.ndarray, depth: np.ndarray | None, hw, source_cfg,
                 synth_cfg, lidar_beams: int | None, rng: np.random.Generator,
-                where: str, sensor: lidar_lib.VirtualSensor | None = None) -> np.ndarray:
+                where: str, sensor: lidar_lib.VirtualSensor | None = None,
+                box: tuple[int, int, int, int] | None = None) -> np.ndarray:
   mode = source_cfg.prompt
   points = frame.get("lidar_points")
+  prompt_image = frame.get("prompt_depth")
+  if prompt_image is not None and mode in ("lidar", "auto"):
+    # A sparse depth image already in this camera (clip folders' prompt/): resampled with the
+    # image's crop as its returns would project, never interpolated.
+    keep, total = int(source_cfg.beams), int(lidar_beams or source_cfg.source_beams)
+    if 0 < keep < total:
+      raise base.DataError(
+          f"{where}: beams={keep}: beam downsampling is not available for prompt depth images "
+          "(prompt/ has no scan lines); give LiDAR points (lidar/) or set beams=0")
+    prompt_image = np.asarray(prompt_image, np.float32)
+    in_hw = np.shape(frame["image"])[:2]
+    if prompt_image.shape != in_hw or not np.all(np.isfinite(prompt_image)):
+      raise base.DataError(f"{where}: prompt depth image {prompt_image.shape} must be finite "
+                           f"and of the image's size {in_hw}")
+    return crop_resize_sparse(prompt_image, box or (0, 0, in_hw[1], in_hw[0]), hw)
   if mode == "lidar" or (mode == "auto" and points is not None):
     if points is None or frame.get("cam_T_lidar") is None:
       raise base.DataError(f"{where}: prompt='lidar' but the frame has no LiDAR")
@@ -320,7 +368,8 @@ def _may_synthesize(frames: Sequence[Sequence[Frame]], source_cfg) -> bool:
   """Whether some view of the clip gets a virtual-LiDAR prompt (then a sensor is drawn)."""
   mode = source_cfg.prompt
   return mode == "synthesize" or (mode == "auto" and any(
-      f.get("lidar_points") is None for row in frames for f in row))
+      f.get("lidar_points") is None and f.get("prompt_depth") is None
+      for row in frames for f in row))
 
 
 # Depth-range rule a sample used (`meta_range_rule`).
@@ -438,7 +487,7 @@ def build_sample(frames: Sequence[Sequence[Frame]], view_valid: np.ndarray, data
           sky[t] = crop_resize(np.asarray(frame["sky"], bool), box, out_hw, nearest=True)
       if computed[v] and view_valid[t, v]:
         prompt[t, v] = _prompt_for(frame, K, dense, out_hw, source_cfg, synth_cfg,
-                                   lidar_beams, rng, where, sensor)
+                                   lidar_beams, rng, where, sensor, box)
   if static:
     # Zero baseline: every source view is its frame's reference view (image after colour).
     Ks[:, 1:], poses[:, 1:] = Ks[:, :1], poses[:, :1]
@@ -520,8 +569,8 @@ def build_sample(frames: Sequence[Sequence[Frame]], view_valid: np.ndarray, data
 
 __all__ = [
     "RANGE_RULES", "STEREO_FAILURES", "apply_color_jiggle", "build_sample", "color_jiggle",
-    "crop_box", "crop_resize", "crop_resize_K", "cut_prompt_range", "downsample_beams",
-    "draw_color_jiggle", "draw_range_cut", "draw_stereo_failure", "flip_sample",
+    "crop_box", "crop_resize", "crop_resize_K", "crop_resize_sparse", "cut_prompt_range",
+    "downsample_beams", "draw_color_jiggle", "draw_range_cut", "draw_stereo_failure", "flip_sample",
     "project_points", "prompt_availability", "prompt_depth_range", "scale_source_translations",
     "synthesis_config", "synthesize_prompt", "train_depth_range",
 ]
