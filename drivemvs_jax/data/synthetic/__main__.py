@@ -1,4 +1,4 @@
-"""Command line of the synthetic driving world.
+r"""Command line of the synthetic driving world.
 
   python -m drivemvs_jax.data.synthetic export --out DIR --clips N --frames F --size HxW \
       --seed S [--condition day|dark|rain|static] [--no-lidar] [--overwrite]
