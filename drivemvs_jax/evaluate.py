@@ -244,10 +244,16 @@ class ModelPredictor:
 
 
 def load_variables(workdir: str | os.PathLike, step: int | None = None):
-  """Model variables of a training run (the latest checkpoint, or `step`)."""
+  """Model variables of a training run (the latest checkpoint, or `step`) or of an exported
+  weights folder (`python -m drivemvs_jax.convert --kind export`: model.safetensors +
+  config.json; `step` then must be None or the exported step)."""
   workdir = pathlib.Path(workdir)
   if not workdir.is_dir():
-    raise FileNotFoundError(f"--workdir {workdir}: not a directory (expected a training run)")
+    raise FileNotFoundError(f"--workdir {workdir}: not a directory (expected a training run "
+                            "or an exported weights folder)")
+  from drivemvs_jax.convert import export  # pylint: disable=g-import-not-at-top
+  if export.is_export_dir(workdir):
+    return export.load_variables(workdir, step)
   from drivemvs_jax.train import checkpoint  # pylint: disable=g-import-not-at-top
   return checkpoint.restore_variables(str(workdir), step=step)
 
@@ -275,9 +281,11 @@ def run_model_config(workdir: str | os.PathLike, config: ml_collections.ConfigDi
 
 def build_model_predictor(workdir: str | os.PathLike, config: ml_collections.ConfigDict,
                           step: int | None = None, name: str | None = None) -> ModelPredictor:
-  """`ModelPredictor` of a run's model (`run_model_config`) with the variables of `workdir`."""
+  """`ModelPredictor` of a run's model (`run_model_config`) with the variables of `workdir`
+  (a training run or an exported weights folder, `load_variables`)."""
   if not pathlib.Path(workdir).is_dir():
-    raise FileNotFoundError(f"--workdir {workdir}: not a directory (expected a training run)")
+    raise FileNotFoundError(f"--workdir {workdir}: not a directory (expected a training run "
+                            "or an exported weights folder)")
   from drivemvs_jax.models import drivemvs  # pylint: disable=g-import-not-at-top
   model_config = run_model_config(workdir, config)
   if "model" in config and (json.loads(model_config.to_json()) !=

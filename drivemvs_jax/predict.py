@@ -3,6 +3,12 @@
     python -m drivemvs_jax.predict --workdir runs/tiny --clip my_clip/ --out out/
     python -m drivemvs_jax.predict --baseline densify_linear --clip my_clip/ --out out/ --video
 
+`--workdir` is a training run (its latest checkpoint, or `--step`) or a weights folder exported
+by `python -m drivemvs_jax.convert --kind export`. This command is a thin layer over the Python
+API (`drivemvs_jax.api`): the windows, sources, prompts and combination are
+`api.run_windows`'s, so `api.load(W).predict_clip(...)` on the clip's arrays gives the same
+depth.
+
 The clip is a clip folder (DESIGN §8; `drivemvs_jax.data.clip_folder.read_clip` validates it and
 its errors name the offending file). LiDAR is optional: without `lidar/` every prompt is empty
 (the model runs without prompts) and the depth range is the config's fixed range
@@ -16,12 +22,14 @@ How it runs
   pipeline's pose-distance rule (`data/tuples.py`), and each window becomes one batch element
   through the pipeline's eval transforms (`data/transforms.build_sample`: centre crop to the
   model's aspect ratio, resize to `data.image_hw`, K changed with the image, prompts projected
-  from each view's own LiDAR sweep, depth range from the prompts).
+  from each view's own LiDAR sweep, depth range from the prompts). `--prompt_mode` keeps the
+  prompts of every view (`both`), the reference only, the sources only or none; the range then
+  comes from the kept prompts. `--batch_size` windows go through the model at once.
 * A frame that appears in several windows gets `combine='mean'`: the geometric mean of its
   predictions (mean in log depth, so scale errors average symmetrically), or `'last'`: the
   prediction of the latest window that holds it (the most future context). A frame is written
   as soon as no later window can contain it, so at most T frames of predictions are held;
-  decoded frames live in an LRU cache of 2 T (N + 1) entries.
+  decoded frames live in an LRU cache of 2 T (N + 1) x batch_size entries.
 * Depth is predicted at the model's input size and resized back with **nearest** (PyTorch's
   rule, as the metrics do) into the crop box in the clip's own image size; outside the box (when
   the aspect ratios differ) depth is 0 = invalid. The clip's own K then applies unchanged.
@@ -35,12 +43,14 @@ Outputs in `--out`, per frame `NNNNNN` (the clip's frame index)
                      poses.txt), coloured by the image, every `ply_stride`-th pixel per axis
   depth.mp4          with --video: the vis pictures at the clip's fps (cv2 'mp4v')
   predict.json       what was run (predictor, windows, stride, combine, crop box, sizes)
+
+A bad folder, file or option is one line `python -m drivemvs_jax.predict: error: ...` naming
+it, exit status 2.
 """
 
 from __future__ import annotations
 
 import argparse
-import collections
 import json
 import logging
 import os
@@ -53,39 +63,19 @@ import ml_collections
 import numpy as np
 import tqdm
 
-from drivemvs_jax import batch as batch_lib
-from drivemvs_jax import metrics as metrics_lib
+from drivemvs_jax import api
+from drivemvs_jax import cli
 from drivemvs_jax import visualize
 from drivemvs_jax.data import clip_folder
 from drivemvs_jax.data import config as data_config_lib
-from drivemvs_jax.data import transforms
-from drivemvs_jax.data import tuples
+from drivemvs_jax.data import prompt_modes
 from drivemvs_jax.geometry import cameras
 
 _log = logging.getLogger(__name__)
 
-COMBINE_MODES = ("mean", "last")
-
-
-def sliding_windows(num_frames: int, window: int, stride: int) -> list[int]:
-  """First frames of the windows: 0, stride, 2 stride, ... plus one ending at the last frame."""
-  if num_frames < 1 or window < 1 or stride < 1:
-    raise ValueError(f"sliding_windows: bad sizes frames={num_frames} window={window} "
-                     f"stride={stride}")
-  window = min(window, num_frames)
-  starts = list(range(0, num_frames - window + 1, stride))
-  if starts[-1] != num_frames - window:
-    starts.append(num_frames - window)
-  return starts
-
-
-def to_native(depth: np.ndarray, box: tuple[int, int, int, int], image_hw: tuple[int, int]
-              ) -> np.ndarray:
-  """Model-size depth `[h,w]` nearest-resized into crop `box` (x0, y0, w, h) of an image_hw map."""
-  x0, y0, w, h = box
-  out = np.zeros(tuple(image_hw), np.float32)
-  out[y0:y0 + h, x0:x0 + w] = metrics_lib.nearest_resize(np.asarray(depth, np.float32), (h, w))
-  return out
+COMBINE_MODES = api.COMBINE_MODES
+sliding_windows = api.sliding_windows
+to_native = api.to_native
 
 
 class _Writer:
@@ -142,16 +132,50 @@ def open_clip(clip_dir: str | os.PathLike) -> clip_folder.ClipSequence:
         f"predict: {clip_dir} is not a valid clip folder (DESIGN §8 format): {e}") from e
 
 
+class _ClipFrames:
+  """A clip folder as an `api.FrameSource`: images, K, poses, LiDAR and prompt images (never
+  the GT)."""
+
+  def __init__(self, seq: clip_folder.ClipSequence, clip_dir: str | os.PathLike):
+    self.seq = seq
+    self.clip_dir = clip_dir
+    self.image_hw = tuple(seq.image_hw)
+    self.has_prompts = seq.has_lidar or seq.has_prompt
+
+  def __len__(self) -> int:
+    return len(self.seq)
+
+  def poses(self) -> np.ndarray:
+    return self.seq.poses()
+
+  def frame(self, i: int) -> dict[str, Any]:
+    seq = self.seq
+    out = {"image": seq.image(i), "K": seq.K[i].copy(), "cam_T_world": seq.cam_T_world[i].copy()}
+    if seq.has_lidar:
+      out["lidar_points"] = seq.lidar(i)
+      out["cam_T_lidar"] = seq.cam_T_lidar.copy()
+    if seq.has_prompt:
+      out["prompt_depth"] = seq.prompt(i)
+    return out
+
+  def frame_name(self, i: int) -> str:
+    return f"{self.clip_dir}#{i}"
+
+
 def predict_clip(predictor, clip_dir: str | os.PathLike, out_dir: str | os.PathLike,
                  config: ml_collections.ConfigDict | None = None, *, stride: int = 0,
                  combine: str = "mean", beams: int = 0, lidar_beams: int = 64,
+                 prompt_mode: str = "both", batch_size: int = 1,
                  ply: bool = True, ply_stride: int = 2, ply_max_depth: float | None = None,
                  video: bool = False, max_frames: int = 0, progress: bool = True
                  ) -> dict[str, Any]:
   """Runs `predictor` over a clip folder in sliding windows and writes the outputs.
 
+  The windows, sources, prompts, depth range and combination are `api.run_windows`'s, the
+  same as `DepthModel.predict_clip` on the clip's arrays.
+
   Args:
-    predictor: a `drivemvs_jax.evaluate.Predictor`.
+    predictor: a `drivemvs_jax.evaluate.Predictor` (e.g. an `api.DepthModel`).
     clip_dir: the clip folder.
     out_dir: output folder (created; nothing is written elsewhere).
     config: experiment config; its `data` block gives T, N, the image size, tuple rules and
@@ -160,6 +184,8 @@ def predict_clip(predictor, clip_dir: str | os.PathLike, out_dir: str | os.PathL
     combine: 'mean' (geometric mean over windows) or 'last' (the latest window).
     beams: keep this many LiDAR beams (0 = all).
     lidar_beams: beams of the clip's LiDAR (for beam downsampling).
+    prompt_mode: which views keep their LiDAR prompt ('both', 'cur_only', 'src_only', 'none').
+    batch_size: windows per predictor call.
     ply, ply_stride, ply_max_depth: point-cloud export, pixel subsampling, far cut.
     video: also write depth.mp4.
     max_frames: only the first max_frames frames (0 = all).
@@ -168,122 +194,71 @@ def predict_clip(predictor, clip_dir: str | os.PathLike, out_dir: str | os.PathL
   Returns:
     The summary written to predict.json.
   """
-  if combine not in COMBINE_MODES:
-    raise ValueError(f"combine: expected one of {COMBINE_MODES}, found {combine!r}")
+  api.check_options(combine, prompt_mode, stride, batch_size)
   data_cfg = (config.data if config is not None and "data" in config
               else data_config_lib.default_data_config())
   seq = open_clip(clip_dir)
+  frames = _ClipFrames(seq, clip_dir)
   num_frames = len(seq) if max_frames <= 0 else min(len(seq), int(max_frames))
-  window = min(int(data_cfg.frames_per_clip), num_frames)
-  stride = int(stride) or max(window // 2, 1)
-  starts = sliding_windows(num_frames, window, stride)
-  out_hw = tuple(int(v) for v in data_cfg.image_hw)
-  box = transforms.crop_box(seq.image_hw, out_hw, None)
-  poses = np.asarray(seq.cam_T_world[:num_frames], np.float64)
-  num_sources = int(data_cfg.num_sources)
-  source_cfg = data_config_lib.source_config("clip", root=str(clip_dir), prompt="lidar",
-                                             beams=int(beams), source_beams=int(lidar_beams))
-  synth_cfg = transforms.synthesis_config(data_cfg.prompt_synthesis)
-  cache: collections.OrderedDict[int, dict[str, Any]] = collections.OrderedDict()
-  # Consecutive windows share most of their frames; a few windows' worth bounds the memory.
-  cache_size = max(2 * window * (num_sources + 1), 8)
-  sources: dict[int, tuple[np.ndarray, np.ndarray]] = {}
-
-  def load(i: int) -> dict[str, Any]:
-    if i in cache:
-      cache.move_to_end(i)
-      return cache[i]
-    fr = {"image": seq.image(i), "K": seq.K[i].copy(), "cam_T_world": seq.cam_T_world[i].copy()}
-    if seq.has_lidar:
-      fr["lidar_points"] = seq.lidar(i)
-      fr["cam_T_lidar"] = seq.cam_T_lidar.copy()
-    cache[i] = fr
-    while len(cache) > cache_size:
-      cache.popitem(last=False)
-    return fr
-
+  plan = api.plan_windows(num_frames, seq.image_hw, data_cfg, stride)
   writer = _Writer(pathlib.Path(out_dir), seq, ply, ply_stride, ply_max_depth, video)
-  pending: dict[int, np.ndarray] = {}  # frame -> sum of log depth ('mean') or depth ('last')
-  counts: dict[int, int] = {}
   written = 0
   try:
-    for w, start in enumerate(tqdm.tqdm(starts, desc="windows", disable=not progress)):
-      refs = list(range(start, start + window))
-      for r in refs:
-        if r not in sources:
-          sources[r] = tuples.select_sources(poses, r, num_sources, data_cfg.tuples)
-      for r in [r for r in sources if r < start]:
-        del sources[r]
-      ids = np.stack([np.concatenate([[r], sources[r][0]]) for r in refs])
-      valid = np.stack([np.concatenate([[True], sources[r][1]]) for r in refs])
-      frames = [[load(int(i)) for i in row] for row in ids]
-      names = [[f"{clip_dir}#{int(i)}" for i in row] for row in ids]
-      # build_sample projects prompts only into views marked valid; without LiDAR no view is
-      # marked, so every prompt stays empty (and the depth range falls back to the fixed one).
-      build_valid = valid if seq.has_lidar else np.zeros_like(valid)
-      sample = transforms.build_sample(frames, build_valid, data_cfg, source_cfg,
-                                       np.random.default_rng(0), False, int(lidar_beams), names,
-                                       synth_cfg=synth_cfg)
-      sample["view_valid"] = valid.astype(bool)
-      arrays = {k: np.asarray(sample[k])[None] for k in batch_lib.REQUIRED_KEYS}
-      batch_lib.validate_batch(arrays)
-      out = predictor.predict(arrays)
-      depth = np.asarray(out["depth"], np.float32)
-      if depth.ndim != 4 or depth.shape[:2] != (1, window):
-        raise ValueError(f"predictor {predictor.name!r}: depth expected [1,{window},h,w], "
-                         f"found {depth.shape}")
-      if not np.all(np.isfinite(depth)) or np.any(depth <= 0):
-        raise FloatingPointError(f"predictor {predictor.name!r}: non-finite or non-positive "
-                                 f"depth in window starting at frame {start}")
-      for t, r in enumerate(refs):
-        if combine == "mean":
-          pending[r] = pending.get(r, 0.0) + np.log(depth[0, t].astype(np.float64))
-          counts[r] = counts.get(r, 0) + 1
-        else:  # the latest window wins; kept as is (no log round trip)
-          pending[r], counts[r] = depth[0, t], 1
-      next_start = starts[w + 1] if w + 1 < len(starts) else num_frames
-      for r in sorted(k for k in pending if k < next_start):
-        value, count = pending.pop(r), counts.pop(r)
-        model_depth = (np.exp(value / count) if combine == "mean" else value).astype(np.float32)
-        writer.write(r, to_native(model_depth, box, seq.image_hw))
-        written += 1
+    for index, depth, _ in api.run_windows(predictor, frames, data_cfg, plan, combine=combine,
+                                           beams=beams, lidar_beams=lidar_beams,
+                                           prompt_mode=prompt_mode, batch_size=batch_size,
+                                           progress=progress):
+      writer.write(index, depth)
+      written += 1
   finally:
     writer.close()
   summary = {
       "clip": str(clip_dir), "predictor": getattr(predictor, "name", type(predictor).__name__),
-      "frames": written, "window": window, "stride": stride, "windows": len(starts),
-      "combine": combine, "num_sources": num_sources, "model_hw": list(out_hw),
-      "image_hw": list(seq.image_hw), "crop_box_xywh": list(box), "lidar": seq.has_lidar,
-      "beams": int(beams), "depth_png_scale": visualize.KITTI_DEPTH_SCALE,
+      "frames": written, "window": plan.window, "stride": plan.stride,
+      "windows": len(plan.starts), "combine": combine, "prompt_mode": prompt_mode,
+      "num_sources": int(data_cfg.num_sources), "model_hw": list(plan.model_hw),
+      "image_hw": list(seq.image_hw), "crop_box_xywh": list(plan.crop_box),
+      "lidar": seq.has_lidar, "prompt_images": seq.has_prompt, "beams": int(beams),
+      "batch_size": int(batch_size),
+      "depth_png_scale": visualize.KITTI_DEPTH_SCALE,
       "ply": ply, "ply_stride": ply_stride, "video": bool(video and writer.want_video),
   }
   (pathlib.Path(out_dir) / "predict.json").write_text(json.dumps(summary, indent=1))
   return summary
 
 
-def _load_config(config_path: str | None, workdir: str | None) -> ml_collections.ConfigDict:
+PROG = "python -m drivemvs_jax.predict"
+
+
+def build_predictor(workdir: str | None, baseline: str | None, config_path: str | None = None,
+                    step: int | None = None) -> tuple[Any, ml_collections.ConfigDict]:
+  """(predictor, config) of the command line: `api.load(workdir, step)` (a training run or an
+  exported weights folder; `--config` then sets the data and evaluation sections only) or a
+  baseline under `--config` (default: the default data and evaluation config)."""
   from drivemvs_jax import evaluate  # pylint: disable=g-import-not-at-top
-  if config_path:
-    return evaluate.with_defaults(evaluate.load_config_file(config_path))
+  config = evaluate.load_config_file(config_path) if config_path else None
   if workdir:
-    from drivemvs_jax.train import checkpoint  # pylint: disable=g-import-not-at-top
-    if not (pathlib.Path(workdir) / checkpoint.CONFIG_FILE).is_file():
-      raise FileNotFoundError(f"--workdir {workdir}: no config.json; pass --config")
-    return evaluate.with_defaults(checkpoint.read_config(workdir))
-  return evaluate.with_defaults(None)
+    model = api.load(workdir, step, config)
+    return model, model.config
+  config = evaluate.with_defaults(config)
+  return evaluate.build_predictors(config, [], [baseline]).popitem()[1], config
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-  parser = argparse.ArgumentParser(prog="python -m drivemvs_jax.predict",
-                                   description=__doc__.split("\n\n")[0])
+  parser = argparse.ArgumentParser(prog=PROG, description=__doc__.split("\n\n")[0])
   parser.add_argument("--clip", required=True, help="clip folder (DESIGN §8)")
   parser.add_argument("--out", required=True, help="output folder")
-  parser.add_argument("--workdir", help="training run to load (latest or --step checkpoint)")
-  parser.add_argument("--config", help="config file[:arg] (default: WORKDIR/config.json)")
+  parser.add_argument("--workdir", help="training run (latest or --step checkpoint) or an "
+                                        "exported weights folder (convert --kind export)")
+  parser.add_argument("--config", help="config file[:arg] for the data and evaluation sections "
+                                       "(default: WORKDIR/config.json)")
   parser.add_argument("--baseline", help="densify_nearest | densify_linear | constant")
   parser.add_argument("--step", type=int, default=None)
   parser.add_argument("--stride", type=int, default=0, help="window stride (0: T // 2)")
   parser.add_argument("--combine", choices=COMBINE_MODES, default="mean")
+  parser.add_argument("--prompt_mode", choices=prompt_modes.PROMPT_MODES, default="both",
+                      help="which views keep their LiDAR prompt")
+  parser.add_argument("--batch_size", type=int, default=1, help="windows per forward call")
   parser.add_argument("--beams", type=int, default=0, help="keep this many LiDAR beams")
   parser.add_argument("--lidar_beams", type=int, default=64, help="beams of the clip's LiDAR")
   parser.add_argument("--ply_stride", type=int, default=2)
@@ -295,16 +270,19 @@ def main(argv: Sequence[str] | None = None) -> int:
   args = parser.parse_args(argv)
   if bool(args.workdir) == bool(args.baseline):
     parser.error("give exactly one of --workdir and --baseline")
-  config = _load_config(args.config, args.workdir)
   from drivemvs_jax import evaluate  # pylint: disable=g-import-not-at-top
-  predictor = evaluate.build_predictors(config, [args.workdir] if args.workdir else [],
-                                        [args.baseline] if args.baseline else [],
-                                        args.step).popitem()[1]
-  summary = predict_clip(predictor, args.clip, args.out, config, stride=args.stride,
-                         combine=args.combine, beams=args.beams, lidar_beams=args.lidar_beams,
-                         ply=not args.no_ply, ply_stride=args.ply_stride,
-                         ply_max_depth=args.ply_max_depth, video=args.video,
-                         max_frames=args.max_frames, progress=not args.quiet)
+  try:
+    predictor, config = build_predictor(args.workdir, args.baseline, args.config, args.step)
+    summary = predict_clip(predictor, args.clip, args.out, config, stride=args.stride,
+                           combine=args.combine, beams=args.beams, lidar_beams=args.lidar_beams,
+                           prompt_mode=args.prompt_mode, batch_size=args.batch_size,
+                           ply=not args.no_ply, ply_stride=args.ply_stride,
+                           ply_max_depth=args.ply_max_depth, video=args.video,
+                           max_frames=args.max_frames, progress=not args.quiet)
+  except (api.InputError, clip_folder.ClipFormatError, evaluate.EvalConfigError,
+          FileNotFoundError) as e:
+    # The user's folders, files and options (the messages name them): one line, status 2.
+    cli.usage_error(PROG, e)
   print(f"wrote {summary['frames']} frames ({summary['windows']} windows of "
         f"{summary['window']}) to {args.out}")
   return 0

@@ -8,6 +8,7 @@
         --config configs/release.py --out weights/release
     python -m drivemvs_jax.convert --kind video_depth_anything \
         --input video_depth_anything_vitb.pth --config configs/release.py --out weights/vda_b
+    python -m drivemvs_jax.convert --kind export --workdir runs/tiny [--step S] --out weights/tiny
 
 Kinds (see `convert/mvsanywhere.py`):
 * `mvsanywhere`: a whole MVSAnywhere DepthModel; DriveMVS's own branches keep their
@@ -34,13 +35,21 @@ Everything the file does not provide keeps the values of a fresh initialisation 
 
 Output: `OUT/` is an `ocp.StandardCheckpointer` checkpoint of `{"params", "batch_stats"}`
 (`config.init_from = OUT` loads its params; batch_stats hold the matching encoder's BatchNorm
-statistics) plus `OUT/conversion_report.txt`. OUT must not exist yet (nothing is overwritten).
+statistics) plus `OUT/conversion_report.txt` and `OUT/conversion.json` (the kind, the input's
+name, the ViT size and the weights' licence, which runs started from OUT inherit:
+`convert/export.py`). OUT must not exist yet (nothing is overwritten).
+
+`--kind export` goes the other way: a training run's checkpoint (`--workdir`, latest or
+`--step`) to a weights folder `OUT/model.safetensors` (parameters and batch statistics only) +
+`OUT/config.json` + `OUT/MODEL_CARD.md` (`convert/export.py`), which `api.load`, `predict`,
+`eval.py --workdir` and `config.init_from` accept.
 """
 
 from __future__ import annotations
 
 import argparse
 import importlib.util
+import json
 import pathlib
 import re
 import sys
@@ -53,6 +62,7 @@ import numpy as np
 from flax.core import meta as flax_meta
 
 from drivemvs_jax.convert import common
+from drivemvs_jax.convert import export
 from drivemvs_jax.convert import mvsanywhere as convert_mvsa
 from drivemvs_jax.convert import release as convert_release
 from drivemvs_jax.models import drivemvs
@@ -60,6 +70,7 @@ from drivemvs_jax.models import variants
 
 KINDS = ("mvsanywhere", "depth_anything_v2", "dinov2", "resnet18", "drivemvs_release",
          "video_depth_anything")
+EXPORT_KIND = "export"  # a training run -> an exported weights folder (convert/export.py)
 # --variant default per kind (without --config).
 DEFAULT_VARIANT = {"mvsanywhere": "mvsanywhere", "drivemvs_release": "release"}
 REPORT_FILE = "conversion_report.txt"
@@ -203,8 +214,10 @@ def convert_state_dict(kind: str, state_dict: Mapping[str, np.ndarray],
 
 
 def save_variables(out_dir: str | pathlib.Path, variables: Mapping[str, Any],
-                   report: Any = None) -> pathlib.Path:
-  """Writes `{"params", "batch_stats"}` with `ocp.StandardCheckpointer` into `out_dir`."""
+                   report: Any = None, record: Mapping[str, Any] | None = None
+                   ) -> pathlib.Path:
+  """Writes `{"params", "batch_stats"}` with `ocp.StandardCheckpointer` into `out_dir`, the
+  report and `record` (`export.conversion_record`: kind, input, licence) beside it."""
   import orbax.checkpoint as ocp  # pylint: disable=g-import-not-at-top
   out = pathlib.Path(out_dir).absolute()
   if out.exists():
@@ -216,6 +229,8 @@ def save_variables(out_dir: str | pathlib.Path, variables: Mapping[str, Any],
     ckptr.wait_until_finished()
   if report is not None:
     (out / REPORT_FILE).write_text(_report_text(report) + "\n")
+  if record is not None:
+    (out / export.CONVERSION_FILE).write_text(json.dumps(dict(record), indent=1) + "\n")
   return out
 
 
@@ -240,8 +255,12 @@ def _report_text(report: Any) -> str:
 def main(argv: Sequence[str] | None = None) -> int:
   parser = argparse.ArgumentParser(prog=PROG,
                                    description=__doc__.split("\n\n")[0])
-  parser.add_argument("--kind", required=True, choices=KINDS)
-  parser.add_argument("--input", required=True, help=".safetensors/.npz/.pth/.ckpt weights")
+  parser.add_argument("--kind", required=True, choices=KINDS + (EXPORT_KIND,))
+  parser.add_argument("--input", help=".safetensors/.npz/.pth/.ckpt weights (every kind but "
+                                      "export)")
+  parser.add_argument("--workdir", help="--kind export: the training run to export")
+  parser.add_argument("--step", type=int, default=None,
+                      help="--kind export: the checkpoint step (default: the latest)")
   parser.add_argument("--config", default=None, help="configs/*.py[:arg] with get_config()")
   parser.add_argument("--variant", default=None,
                       help=f"model variant without --config: {variants.VARIANTS} (default: "
@@ -255,6 +274,17 @@ def main(argv: Sequence[str] | None = None) -> int:
   parser.add_argument("--seed", type=int, default=0, help="init seed of what is not converted")
   parser.add_argument("--out", required=True, help="new output directory")
   args = parser.parse_args(argv)
+  if args.kind == EXPORT_KIND:
+    if not args.workdir or args.input:
+      parser.error("--kind export: give --workdir (a training run), not --input")
+    out = export.export_run(args.workdir, args.out, args.step)
+    licence = json.loads(export.read_metadata(out)["licence"])
+    print(f"wrote {out} ({export.WEIGHTS_FILE}, {export.CONFIG_FILE}, {export.CARD_FILE}); "
+          f"licence: {licence['name']}")
+    return 0
+  if not args.input or args.workdir or args.step is not None:
+    parser.error(f"--kind {args.kind}: give --input (weights to convert); --workdir and --step "
+                 "are for --kind export")
   if args.keep_proj_out and args.kind != "video_depth_anything":
     parser.error("--keep_proj_out: only for --kind video_depth_anything")
   variant = args.variant or DEFAULT_VARIANT.get(args.kind, "full")
@@ -263,7 +293,8 @@ def main(argv: Sequence[str] | None = None) -> int:
   variables, report = convert_state_dict(args.kind, state_dict, model_config, seed=args.seed,
                                          dinov2_targets=args.targets.split(","),
                                          keep_proj_out=args.keep_proj_out)
-  out = save_variables(args.out, variables, report)
+  out = save_variables(args.out, variables, report,
+                       export.conversion_record(args.kind, args.input, state_dict))
   print(report)
   print(f"wrote {out} (params + batch_stats); use it as config.init_from")
   return 0

@@ -1,4 +1,4 @@
-"""Prediction on a clip folder: sliding windows, combination, written files, no-LiDAR clips, errors."""
+"""Prediction on a clip folder, and the Python API and exported weights on the same tiny model."""
 
 from __future__ import annotations
 
@@ -9,8 +9,10 @@ import numpy as np
 import pytest
 
 import eval_fixtures as ef
-from drivemvs_jax import baselines, evaluate, predict, visualize
+import drivemvs_jax
+from drivemvs_jax import api, baselines, evaluate, predict, visualize
 from drivemvs_jax.data import clip_folder
+from drivemvs_jax.data import transforms
 
 
 @pytest.fixture(scope="module")
@@ -88,6 +90,32 @@ def test_predict_writes_png_npy_ply_matching_the_predictor(clip, tmp_path):
   assert "depth" not in arrays
 
 
+def test_prompt_images_stand_in_for_lidar(clip, tmp_path):
+  # prompt/ PNGs made by projecting each frame's LiDAR at the clip's own size (the model's
+  # size here) give the network the LiDAR prompts, to the PNG's quantum (1/256 m).
+  seq = clip_folder.read_clip(clip)
+  frames = []
+  for f in range(len(seq)):
+    frame = seq.frame(f)
+    prompt = transforms.project_points(frame["lidar_points"], seq.cam_T_lidar, seq.K[f],
+                                       seq.image_hw)
+    frames.append({"image": frame["image"], "K": seq.K[f], "cam_T_world": seq.cam_T_world[f],
+                   "prompt_depth": prompt})
+  images_clip = clip_folder.write_clip(tmp_path / "prompt_clip", frames, fps=seq.fps)
+  rec_lidar = Recorder(baselines.DensifyPredictor("nearest", transfer=False))
+  rec_image = Recorder(baselines.DensifyPredictor("nearest", transfer=False))
+  predict.predict_clip(rec_lidar, clip, tmp_path / "a", None, ply=False, progress=False)
+  summary = predict.predict_clip(rec_image, images_clip, tmp_path / "b", None, ply=False,
+                                 progress=False)
+  assert summary["prompt_images"] and not summary["lidar"]
+  assert len(rec_lidar.calls) == len(rec_image.calls)
+  for (a, _), (b, _) in zip(rec_lidar.calls, rec_image.calls):
+    np.testing.assert_array_equal(a["prompt"] > 0, b["prompt"] > 0)
+    assert np.any(a["prompt"] > 0)
+    np.testing.assert_allclose(b["prompt"], a["prompt"], atol=0.5 / 256 + 1e-6)
+    np.testing.assert_allclose(b["depth_range"], a["depth_range"], rtol=2e-3)
+
+
 def test_mean_combination_is_the_geometric_mean_over_windows(clip, tmp_path):
   summary = predict.predict_clip(WindowConstant(), clip, tmp_path, None, stride=1,
                                  combine="mean", ply=False, max_frames=5, progress=False)
@@ -144,3 +172,163 @@ def test_malformed_clip_error_names_the_file(clip, tmp_path):
   with pytest.raises(clip_folder.ClipFormatError, match=r"predict: .*poses\.txt"):
     predict.predict_clip(baselines.ConstantPredictor(1.0), bad, tmp_path / "out", None,
                          progress=False)
+
+
+# ------------------------------------------------------------------------------------------
+# The Python API, the CLI and exported weights on one tiny model
+# ------------------------------------------------------------------------------------------
+
+MODEL_HW = (64, 96)   # the smallest input the `test` variant takes (the clip's size)
+
+
+def _random_variables(shapes, rng):
+  """Variables of the given shapes: N(0, 0.05) weights, norm scales and BatchNorm variances
+  near 1, means 0. No initialisation is compiled (the network's own zero-initialised branches
+  are awake too, so the prompts matter)."""
+  def value(path, leaf):
+    name = str(getattr(path[-1], "key", path[-1]))
+    shape, dtype = leaf.shape, leaf.dtype
+    if not np.issubdtype(dtype, np.floating):
+      return np.zeros(shape, dtype)
+    if name in ("var", "scale"):
+      return (1.0 + 0.05 * np.abs(rng.standard_normal(shape))).astype(dtype)
+    if name == "mean":
+      return np.zeros(shape, dtype)
+    return (0.05 * rng.standard_normal(shape)).astype(dtype)
+  import jax  # pylint: disable=g-import-not-at-top
+  return jax.tree_util.tree_map_with_path(value, shapes)
+
+
+@pytest.fixture(scope="module")
+def workdir(tmp_path_factory):
+  """A run's workdir as train.py leaves it (config.json, checkpoints/1/state) with random
+  variables of the `test` variant."""
+  import jax  # pylint: disable=g-import-not-at-top
+  from flax.core import meta  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.config_lib import base_config  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.models import drivemvs  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.train import checkpoint  # pylint: disable=g-import-not-at-top
+  config = base_config(variant="test", image_hw=MODEL_HW, frames=2, sources=2, batch_size=1,
+                       num_steps=1)
+  model = drivemvs.build_model(config.model)
+  batch = drivemvs.example_batch(config.model, frames=2, views=3, image_hw=MODEL_HW)
+  shapes = meta.unbox(jax.eval_shape(lambda: drivemvs.init_variables(model, batch,
+                                                                     jax.random.key(0))))
+  variables = _random_variables(dict(shapes), np.random.default_rng(3))
+  root = tmp_path_factory.mktemp("api_run")
+  checkpoint.write_config(root, config)
+  with checkpoint.Checkpointer(root / checkpoint.CHECKPOINT_SUBDIR, keep=None,
+                               async_save=False) as ck:
+    ck.save(1, {"step": np.int32(1), **variables}, force=True)
+  # Half the compile time (the flax examples' test habit). Both sides of every comparison
+  # below run the same compiled program: loads of one model share their jitted forward.
+  optimize = jax.config.read("jax_disable_most_optimizations")
+  jax.config.update("jax_disable_most_optimizations", True)
+  yield root
+  jax.config.update("jax_disable_most_optimizations", optimize)
+
+
+FRAMES = 3  # of the clip: 2 windows of T = 2 (frame 1 in both)
+
+
+def _clip_arrays(clip, frames=FRAMES):
+  """The clip folder's first frames as a user holds them (world_T_cam straight from
+  poses.txt, as read_clip reads it)."""
+  seq = clip_folder.read_clip(clip)
+  rows = np.loadtxt(clip / "poses.txt", dtype=np.float64).reshape(-1, 3, 4)[:frames]
+  world_T_cam = np.concatenate([rows, np.tile([[[0.0, 0.0, 0.0, 1.0]]], (frames, 1, 1))], 1)
+  return dict(images=np.stack([seq.image(i) for i in range(frames)]), K=seq.K[:frames],
+              world_T_cam=world_T_cam, lidar=[seq.lidar(i) for i in range(frames)],
+              cam_T_lidar=seq.cam_T_lidar)
+
+
+def test_api_equals_the_predict_command(workdir, clip, tmp_path):
+  out = tmp_path / "cli"
+  assert predict.main(["--workdir", str(workdir), "--clip", str(clip), "--out", str(out),
+                       "--no_ply", "--quiet", "--combine", "mean",
+                       "--max_frames", str(FRAMES)]) == 0
+  summary = json.loads((out / "predict.json").read_text())
+  assert summary["model_hw"] == list(MODEL_HW) and summary["frames"] == FRAMES
+  model = drivemvs_jax.load(workdir)
+  assert isinstance(model, api.DepthModel) and tuple(model.config.data.image_hw) == MODEL_HW
+  depth = model.predict_clip(**_clip_arrays(clip), combine="mean")
+  assert depth.shape == (FRAMES,) + ef.CLIP_HW and np.all(depth > 0)
+  for f in range(FRAMES):
+    np.testing.assert_array_equal(depth[f], np.load(out / "depth" / f"{f:06d}.npy"),
+                                  err_msg=f"frame {f}")
+  # The sky probability comes from the same forward (the depth is unchanged), in [0, 1].
+  same, sky = model.predict_clip(**_clip_arrays(clip), combine="mean", return_sky=True)
+  np.testing.assert_array_equal(same, depth)
+  assert sky.shape == depth.shape and np.all((sky >= 0) & (sky <= 1)) and np.ptp(sky) > 0
+  # The LiDAR prompts reach the network: without them the depth changes.
+  bare = model.predict_clip(**_clip_arrays(clip), prompt_mode="none")
+  assert np.abs(np.log(bare / depth)).mean() > 1e-4
+
+
+def test_export_loads_and_predicts_as_the_run(workdir, clip, tmp_path):
+  from safetensors.numpy import load_file  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.convert import __main__ as convert_main  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.convert import export  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.train import checkpoint  # pylint: disable=g-import-not-at-top
+  out = tmp_path / "export"
+  assert convert_main.main(["--kind", "export", "--workdir", str(workdir), "--out",
+                            str(out)]) == 0
+  assert sorted(p.name for p in out.iterdir()) == sorted(
+      [export.WEIGHTS_FILE, export.CONFIG_FILE, export.CARD_FILE])
+  assert json.loads((out / "config.json").read_text()) == json.loads(
+      (workdir / "config.json").read_text())
+  # Parameters and batch statistics only, bit for bit.
+  flat = load_file(str(out / export.WEIGHTS_FILE))
+  run = export.flatten_variables(checkpoint.restore_variables(workdir))
+  assert sorted(flat) == sorted(run) and all(k.split("/")[0] in ("params", "batch_stats")
+                                             for k in flat)
+  assert any(k.startswith("batch_stats/") for k in flat)
+  for k in run:
+    np.testing.assert_array_equal(flat[k], run[k], err_msg=k)
+  card = (out / export.CARD_FILE).read_text()
+  assert card.startswith('---\nlicense: "apache-2.0"\n'), card[:80]   # trained from scratch
+  assert export.read_metadata(out)["step"] == "1"
+  # Loaded from the export: the same depth as from the run.
+  arrays = _clip_arrays(clip)
+  from_run = drivemvs_jax.load(workdir).predict_clip(**arrays)
+  from_export = drivemvs_jax.load(out).predict_clip(**arrays)
+  np.testing.assert_array_equal(from_export, from_run)
+  assert predict.main(["--workdir", str(out), "--clip", str(clip), "--out", str(tmp_path / "p"),
+                       "--no_ply", "--quiet", "--max_frames", str(FRAMES)]) == 0
+  for f in range(FRAMES):
+    np.testing.assert_array_equal(np.load(tmp_path / "p" / "depth" / f"{f:06d}.npy"),
+                                  from_run[f], err_msg=f"frame {f}")
+  # eval.py --workdir reads the same variables; config.init_from loads them (params and
+  # batch_stats) through init_weights_path, as train/loop.py does.
+  for k, v in export.flatten_variables(evaluate.load_variables(out)).items():
+    np.testing.assert_array_equal(v, run[k], err_msg=k)
+  with pytest.raises(FileNotFoundError, match=r"^--step 5: .* exported weights folder of step 1"):
+    evaluate.load_variables(out, step=5)
+  variables = checkpoint.restore_variables(workdir)
+  for collection in ("params", "batch_stats"):
+    zeros = {k: np.zeros_like(v) for k, v in export.flatten_variables(variables).items()
+             if k.startswith(collection + "/")}
+    template = export.unflatten_variables(zeros)[collection]
+    loaded, report = checkpoint.load_params(template, export.init_weights_path(out),
+                                            collection=collection)
+    assert not report.missing and not report.unused and report.loaded
+    for k, v in export.flatten_variables({collection: loaded}).items():
+      np.testing.assert_array_equal(v, run[k], err_msg=k)
+
+
+def test_command_errors_are_one_line(clip, tmp_path, capsys):
+  with pytest.raises(SystemExit) as excinfo:
+    predict.main(["--workdir", str(tmp_path / "no_run"), "--clip", str(clip), "--out",
+                  str(tmp_path / "out")])
+  assert excinfo.value.code == 2
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and str(tmp_path / "no_run") in err, err
+  assert err.startswith("python -m drivemvs_jax.predict: error: load: ")
+  from drivemvs_jax.convert import __main__ as convert_main  # pylint: disable=g-import-not-at-top
+  with pytest.raises(FileNotFoundError, match=r"^--workdir .*no_run: not a folder"):
+    convert_main.main(["--kind", "export", "--workdir", str(tmp_path / "no_run"), "--out",
+                       str(tmp_path / "exp")])
+  with pytest.raises(SystemExit):
+    convert_main.main(["--kind", "export", "--input", "x.pth", "--out", str(tmp_path / "e")])
+  assert "--kind export: give --workdir" in capsys.readouterr().err
+  assert not (tmp_path / "out").exists() and not (tmp_path / "exp").exists()
