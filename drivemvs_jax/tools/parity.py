@@ -11,12 +11,12 @@ configuration; sizes, planes, views and the patch grid are read from the file an
 never assumed. The tool converts `params/` with the project's converters, runs the matching
 Flax component on `inputs/`, and prints one table per file: for every output and intermediate
 the max abs error, the max rel error (over elements with |ref| >= 1e-3 max|ref|), the
-tolerance (README §7) and PASS / FAIL. The exit status is 0 only if every row passes.
+tolerance (`TOL`) and PASS / FAIL. The exit status is 0 only if every row passes.
 
 The DriveMVS release's full-model files (metadata `release`; sets `full_model`,
 `full_model_modes`, `full_model_n2`, whose weights are in the file their `params_file` names)
 run through the release form (`model.form="release"`) at the file's widths, in every prompt
-mode the file holds, with the vectors README R.10 tolerances (`tools/parity_release.py`).
+mode the file holds, at the release tolerances (`tools/parity_release.py`).
 
 `--as drivemvs` runs a full-model file through DriveMVS with every DriveMVS branch switched on
 (`variants.model_config("vectors_drivemvs")`: PACV, prompt encoder, TCC refinements, temporal
@@ -24,9 +24,11 @@ layers; T = 1) with the new branches at their zero initialisation; it must repro
 all the same, with `--prompts none` (all prompts invalid) or `--prompts random` (random sparse
 LiDAR-like prompts in every view, which zero-initialised branches must ignore).
 
-Tolerances and exclusions (README §7): element-wise |got - ref| <= atol + rtol |ref|;
-`lowest_cost` is compared as a plane (rtol of the planes) outside near ties (reference top-1
-and top-2 costs within 1e-4); `overall_mask` exactly; `depth_masked` where |sky - 0.5| > 1e-4;
+Tolerances (`TOL`): element-wise |got - ref| <= atol + rtol |ref|, at about 10x the float32
+error this port measures on the public files (XLA:CPU), the measured values beside them;
+`--tol_scale F` multiplies them all (for another backend, e.g. GPU matmul precision).
+Exclusions (README §7): `lowest_cost` is compared as a plane (rtol of the planes) outside near
+ties (reference top-1 and top-2 costs within 1e-4); `overall_mask` exactly; `depth_masked` where |sky - 0.5| > 1e-4;
 samples whose largest source translation is below 1 cm are "near-stationary" and get the
 looser tolerances (and up to 1 % of their `lowest_cost` pixels may change plane).
 
@@ -77,26 +79,45 @@ class Tol:
   rtol: float
   stationary: tuple[float, float] | None = None
 
+  def scaled(self, factor: float) -> Tol:
+    """Every bound times `factor` (exact comparisons stay exact)."""
+    st = None if self.stationary is None else tuple(factor * t for t in self.stationary)
+    return Tol(factor * self.atol, factor * self.rtol, st)
 
-# Vectors README §7 (the "suggested parity tolerances"); entries not in its table are marked.
+
+# About 10x the float32 error the port measures on the public vector files (XLA:CPU, rounded
+# up to one significant digit, never below 1e-6 absolute on O(1) tensors), so that a slip of
+# the size of a wrong LayerNorm eps fails (tests/tools/test_mutations.py). Measured max |err|
+# (or max relative error for the rtol entries; the tensor that sets it) in the comments. The
+# near-stationary entries are the vectors README's (§7, R.10): the public files have no such
+# sample to measure. Another backend (GPU matmuls, other thread counts) may need `--tol_scale`.
 TOL = {
-    "dinov2": Tol(5e-4, 1e-4),
-    "dinov2_resize": Tol(1e-5, 1e-5),  # resized image, interpolated pos-embed (exact maths)
-    "dpt_head": Tol(2e-4, 1e-4),
-    "matching_encoder": Tol(1e-4, 1e-4),
-    "cost_volume": Tol(2e-4, 1e-4),
-    "mlp_input": Tol(1e-3, 1e-4),
-    "depth_planes_set": Tol(0.0, 1e-6),
-    "pose_distance": Tol(1e-5, 1e-4),  # not in §7: float32 products of 4x4 poses
-    "poses": Tol(1e-5, 1e-4),  # not in §7: src_cam_T_cur_cam, cur_cam_T_src_cam
-    "tokens": Tol(1e-3, 1e-3, (1e-2, 1e-2)),  # mono / CV tokens (near-stationary: not in §7)
-    "full_cost_volume": Tol(1e-3, 1e-3, (1e-2, 1e-3)),
-    "decoder_raw": Tol(1e-3, 1e-3, (1e-2, 1e-2)),  # not in §7: logits between tokens and depth
-    "depth": Tol(1e-5, 1e-3, (1e-5, 5e-3)),
-    "log_depth": Tol(1e-3, 0.0, (5e-3, 0.0)),
-    "sky": Tol(1e-4, 1e-3, (1e-3, 1e-2)),
-    "range": Tol(0.0, 1e-4, (0.0, 1e-3)),
+    "dinov2": Tol(4e-5, 0.0),  # 3.6e-6 (block_output_11; tokens 2.4e-6)
+    "dinov2_resize": Tol(9e-6, 0.0),  # 8.6e-7 (pos_embed_interpolated; resized image 4.8e-7)
+    "dpt_head": Tol(5e-5, 0.0),  # 4.8e-6 (sky_pred_s0; path_1 3.9e-6, layer_* <= 1.4e-6)
+    "matching_encoder": Tol(7e-5, 0.0),  # 6.1e-6 (features; layer1 3.6e-6)
+    "matching_feats": Tol(1e-4, 0.0),  # 9.5e-6 (full model matching_feats_cur)
+    "cost_volume": Tol(6e-5, 0.0, (2e-4, 1e-4)),  # 5.7e-6 (mlp_output; cost_volume 1.7e-6)
+    "mlp_input": Tol(8e-4, 0.0, (1e-3, 1e-4)),  # 7.7e-5 (46 metadata channels, depths in m)
+    "depth_planes_set": Tol(0.0, 1e-6),  # 1.6e-7 relative (README §7: about one float32 ulp)
+    "pose_distance": Tol(1e-5, 0.0),  # 9.2e-7 (r_measure)
+    "poses": Tol(2e-6, 0.0),  # 1.2e-7 (src_cam_T_cur_cam; float32 products of 4x4 poses)
+    "tokens": Tol(7e-5, 0.0, (1e-2, 1e-2)),  # 6.2e-6 (CV block11 patch tokens; mono 2.2e-6)
+    "full_cost_volume": Tol(2e-4, 0.0, (1e-2, 1e-3)),  # 1.6e-5 (pass0/cost_volume)
+    "decoder_raw": Tol(9e-5, 0.0, (1e-2, 1e-2)),  # 8.5e-6 (pass0 sky_pred_s0 logits)
+    "depth": Tol(1e-6, 7e-5, (1e-5, 5e-3)),  # 6.6e-6 relative (pass0/depth_pred_s0)
+    "log_depth": Tol(4e-5, 0.0, (5e-3, 0.0)),  # 4.0e-6 (log_depth_pred_s0)
+    "sky": Tol(2e-5, 0.0, (1e-3, 1e-2)),  # 1.9e-6 (sky_pred_s0)
+    # 5.4e-7 relative (lowest_cost as a plane; depth planes 5.0e-7, min / max depth 4.3e-7)
+    "range": Tol(0.0, 6e-6, (0.0, 1e-3)),
 }
+
+
+def scaled_tolerances(tol: Mapping[str, Tol], factor: float) -> dict[str, Tol]:
+  """`tol` with every entry times `factor` (`--tol_scale`)."""
+  if not factor > 0:
+    raise ValueError(f"tolerance scale must be > 0, found {factor}")
+  return {k: t.scaled(factor) for k, t in tol.items()}
 
 
 # ------------------------------------------------------------------------------------------
@@ -428,7 +449,7 @@ def _t0(x: Any) -> np.ndarray:
   return np.asarray(x)[:, 0]
 
 
-def full_model_checks(run: FullModelRun) -> list[Check]:
+def full_model_checks(run: FullModelRun, tol: Mapping[str, Tol] = TOL) -> list[Check]:
   """Every output and intermediate of a full-model vector file against a DriveMVS run."""
   vf, out = run.vf, run.out
   ref_out, ref = vf.outputs, vf.intermediates
@@ -440,19 +461,19 @@ def full_model_checks(run: FullModelRun) -> list[Check]:
 
   # Encoders and poses.
   checks.append(compare("src_cam_T_cur_cam", _t0(aux["src_T_ref"]), ref["src_cam_T_cur_cam"],
-                        TOL["poses"]))
+                        tol["poses"]))
   checks.append(compare("cur_cam_T_src_cam", _t0(aux["ref_T_src"]), ref["cur_cam_T_src_cam"],
-                        TOL["poses"]))
+                        tol["poses"]))
   feats = _t0(aux["matching_feats"])  # [B, V, h, w, C]
   checks.append(compare("matching_feats_cur", feats[:, 0], nchw_to_nhwc(ref["matching_feats_cur"]),
-                        TOL["matching_encoder"]))
+                        tol["matching_feats"]))
   checks.append(compare("matching_feats_src", feats[:, 1:],
-                        nchw_to_nhwc(ref["matching_feats_src"]), TOL["matching_encoder"]))
+                        nchw_to_nhwc(ref["matching_feats_src"]), tol["matching_feats"]))
   layers = vf.metadata["config"]["mono_intermediate_layers"]
   for (patch, cls), i in zip(aux["mono_feats"], layers):
     for kind, got in (("patch_tokens", patch), ("cls_token", cls)):
       name = f"mono_feats/layer{i:02d}/{kind}"
-      checks.append(compare(name, _t0(got), ref[name], TOL["tokens"], stationary=st))
+      checks.append(compare(name, _t0(got), ref[name], tol["tokens"], stationary=st))
 
   # Per pass.
   cv_layers = vf.metadata["config"]["cv_encoder_layers"]
@@ -460,62 +481,62 @@ def full_model_checks(run: FullModelRun) -> list[Check]:
     pre = f"pass{p}/"
     cost_ref = ref[pre + "cost_volume"]  # (B, D, h, w)
     cost = np.moveaxis(_t0(rec["cost_volume"]), -1, 1)
-    checks.append(compare(pre + "cost_volume", cost, cost_ref, TOL["full_cost_volume"],
+    checks.append(compare(pre + "cost_volume", cost, cost_ref, tol["full_cost_volume"],
                           stationary=st))
     checks.append(compare(pre + "depth_planes", _t0(rec["depth_planes"]),
-                          ref[pre + "depth_planes"], TOL["range"], stationary=st))
+                          ref[pre + "depth_planes"], tol["range"], stationary=st))
     rng = _t0(rec["depth_range"])  # [B, 2]
     for j, which in enumerate(("min_depth", "max_depth")):
       checks.append(compare(pre + which, rng[:, j], ref[pre + which].reshape(-1),
-                            TOL["range"], stationary=st))
+                            tol["range"], stationary=st))
     top2 = np.sort(cost_ref, axis=1)[:, -2:]
     clear = (top2[:, 1] - top2[:, 0]) > NEAR_TIE
     checks.append(compare(pre + "lowest_cost", _t0(rec["lowest_cost"]), ref[pre + "lowest_cost"],
-                          Tol(0.0, TOL["range"].rtol, TOL["range"].stationary), stationary=st,
+                          Tol(0.0, tol["range"].rtol, tol["range"].stationary), stationary=st,
                           where=clear, max_bad_fraction=np.where(st, NEAR_STATIONARY_FLIPS, 0.0),
                           note="as a plane, near ties skipped"))
     checks.append(exact(pre + "overall_mask", _t0(rec["overall_mask"]).astype(np.float32),
                         ref[pre + "overall_mask"]))
     checks.append(compare(pre + "cv_patch_embed_tokens", _t0(rec["cv_patch_embed_tokens"]),
-                          ref[pre + "cv_patch_embed_tokens"], TOL["tokens"], stationary=st))
+                          ref[pre + "cv_patch_embed_tokens"], tol["tokens"], stationary=st))
     checks.append(compare(pre + "cv_block0_input", _t0(rec["cv_block0_input"]),
-                          ref[pre + "cv_block0_input"], TOL["tokens"], stationary=st))
+                          ref[pre + "cv_block0_input"], tol["tokens"], stationary=st))
     for blk in cv_layers:
       name = f"cv_fuser_out/before_block{blk:02d}"
       checks.append(compare(pre + name, _t0(rec[f"fuser_out/before_block{blk:02d}"]),
-                            ref[pre + name], TOL["tokens"], stationary=st))
+                            ref[pre + name], tol["tokens"], stationary=st))
     for (patch, cls), blk in zip(rec["cv_outputs"], cv_layers):
       for kind, got in (("patch_tokens", patch), ("cls_token", cls)):
         name = f"cv_encoder/block{blk:02d}/{kind}"
-        checks.append(compare(pre + name, _t0(got), ref[pre + name], TOL["tokens"],
+        checks.append(compare(pre + name, _t0(got), ref[pre + name], tol["tokens"],
                               stationary=st))
     for i, logits in enumerate(rec["depth_logits"]):
       name = f"decoder_raw/log_depth_pred_s{i}_b1hw"
-      checks.append(compare(pre + name, _t0(logits), ref[pre + name][:, 0], TOL["decoder_raw"],
+      checks.append(compare(pre + name, _t0(logits), ref[pre + name][:, 0], tol["decoder_raw"],
                             stationary=st))
     for i, logits in enumerate(rec.get("sky_logits", [])):
       name = f"decoder_raw/sky_pred_s{i}_b1hw"
-      checks.append(compare(pre + name, _t0(logits), ref[pre + name][:, 0], TOL["decoder_raw"],
+      checks.append(compare(pre + name, _t0(logits), ref[pre + name][:, 0], tol["decoder_raw"],
                             stationary=st))
   for i, depth in enumerate(passes[0]["depth_scales"]):
     name = f"pass0/depth_pred_s{i}_b1hw"
-    checks.append(compare("outputs/" + name, _t0(depth), ref_out[name][:, 0], TOL["depth"],
+    checks.append(compare("outputs/" + name, _t0(depth), ref_out[name][:, 0], tol["depth"],
                           stationary=st))
 
   # Final outputs (the last pass).
   for i in range(len(out["depth_scales"])):
     sfx = f"_s{i}_b1hw"
     checks.append(compare("outputs/depth_pred" + sfx, _t0(out["depth_scales"][i]),
-                          ref_out["depth_pred" + sfx][:, 0], TOL["depth"], stationary=st))
+                          ref_out["depth_pred" + sfx][:, 0], tol["depth"], stationary=st))
     checks.append(compare("outputs/log_depth_pred" + sfx, _t0(out["log_depth_scales"][i]),
-                          ref_out["log_depth_pred" + sfx][:, 0], TOL["log_depth"],
+                          ref_out["log_depth_pred" + sfx][:, 0], tol["log_depth"],
                           stationary=st))
     sky_ref = ref_out["sky_pred" + sfx][:, 0]
     checks.append(compare("outputs/sky_pred" + sfx, _t0(out["sky_prob"][i]), sky_ref,
-                          TOL["sky"], stationary=st))
+                          tol["sky"], stationary=st))
     checks.append(compare("outputs/depth_masked_pred" + sfx,
                           _t0(out["depth_masked_scales"][i]),
-                          ref_out["depth_masked_pred" + sfx][:, 0], TOL["depth"],
+                          ref_out["depth_masked_pred" + sfx][:, 0], tol["depth"],
                           stationary=st, where=np.abs(sky_ref - 0.5) > SKY_MARGIN,
                           note="|sky-0.5| <= 1e-4 skipped"))
   last = passes[-1]
@@ -523,7 +544,7 @@ def full_model_checks(run: FullModelRun) -> list[Check]:
   top2 = np.sort(cost_ref, axis=1)[:, -2:]
   checks.append(compare("outputs/lowest_cost_bhw", _t0(last["lowest_cost"]),
                         ref_out["lowest_cost_bhw"],
-                        Tol(0.0, TOL["range"].rtol, TOL["range"].stationary), stationary=st,
+                        Tol(0.0, tol["range"].rtol, tol["range"].stationary), stationary=st,
                         where=(top2[:, 1] - top2[:, 0]) > NEAR_TIE,
                         max_bad_fraction=np.where(st, NEAR_STATIONARY_FLIPS, 0.0),
                         note="as a plane, near ties skipped"))
@@ -549,7 +570,7 @@ def _check_nothing_left_out(vf: common.VectorFile, checks: Sequence[Check],
 # ------------------------------------------------------------------------------------------
 
 
-def dinov2_checks(vf: common.VectorFile) -> list[Check]:
+def dinov2_checks(vf: common.VectorFile, tol: Mapping[str, Tol] = TOL) -> list[Check]:
   """MonoEncoder (DINOv2 + the 14/16 resize) against a dinov2 vector file."""
   conf = vf.metadata["config"]
   v = conf["vit"]
@@ -563,19 +584,19 @@ def dinov2_checks(vf: common.VectorFile) -> list[Check]:
   checks = []
   for (patch, cls), i in zip(feats, layers):
     checks.append(compare(f"layer{i:02d}/patch_tokens", patch,
-                          vf.outputs[f"layer{i:02d}/patch_tokens"], TOL["dinov2"]))
+                          vf.outputs[f"layer{i:02d}/patch_tokens"], tol["dinov2"]))
     checks.append(compare(f"layer{i:02d}/cls_token", cls, vf.outputs[f"layer{i:02d}/cls_token"],
-                          TOL["dinov2"]))
+                          tol["dinov2"]))
   ref = vf.intermediates
   for name in sorted(ref):
     want = nchw_to_nhwc(ref[name]) if name == "resized_image" else ref[name]
-    tol = TOL["dinov2_resize"] if name in ("resized_image", "pos_embed_interpolated") else (
-        TOL["dinov2"])
-    checks.append(compare(name, aux[name], want, tol))
+    resize = name in ("resized_image", "pos_embed_interpolated")
+    row_tol = tol["dinov2_resize" if resize else "dinov2"]
+    checks.append(compare(name, aux[name], want, row_tol))
   return checks
 
 
-def dpt_head_checks(vf: common.VectorFile) -> list[Check]:
+def dpt_head_checks(vf: common.VectorFile, tol: Mapping[str, Tol] = TOL) -> list[Check]:
   """DPTHead against a dpt_head vector file (raw logits and every intermediate)."""
   d = vf.metadata["config"]["dpt"]
   patch_hw = tuple(int(x) for x in vf.inputs["patch_hw"])
@@ -588,16 +609,16 @@ def dpt_head_checks(vf: common.VectorFile) -> list[Check]:
   checks = []
   for i in range(4):
     checks.append(compare(f"log_depth_pred_s{i}_b1hw", out["depth_logits"][i],
-                          vf.outputs[f"log_depth_pred_s{i}_b1hw"][:, 0], TOL["dpt_head"]))
+                          vf.outputs[f"log_depth_pred_s{i}_b1hw"][:, 0], tol["dpt_head"]))
     checks.append(compare(f"sky_pred_s{i}_b1hw", out["sky_logits"][i],
-                          vf.outputs[f"sky_pred_s{i}_b1hw"][:, 0], TOL["dpt_head"]))
+                          vf.outputs[f"sky_pred_s{i}_b1hw"][:, 0], tol["dpt_head"]))
   for name in sorted(vf.intermediates):
     want = nchw_to_nhwc(vf.intermediates[name])
     key, _, sample = name.partition("__sample")
     got = aux[key]
     if sample:
       got = got[int(sample):int(sample) + 1]
-    checks.append(compare(name, got, want, TOL["dpt_head"]))
+    checks.append(compare(name, got, want, tol["dpt_head"]))
   return checks
 
 
@@ -614,7 +635,8 @@ MATCHING_INTERMEDIATES = {
 }
 
 
-def matching_encoder_checks(vf: common.VectorFile) -> list[Check]:
+def matching_encoder_checks(vf: common.VectorFile, tol: Mapping[str, Tol] = TOL
+                            ) -> list[Check]:
   """MatchingEncoder against a matching_encoder vector file."""
   feature_dim = int(vf.metadata["config"]["matching_feature_dims"])
   model, fn = _matching_fn(feature_dim)
@@ -624,7 +646,7 @@ def matching_encoder_checks(vf: common.VectorFile) -> list[Check]:
   features, state = fn(variables, image)
   inter = {k: np.asarray(v[0]) for k, v in state["intermediates"].items()}
   checks = [compare("features", features, nchw_to_nhwc(vf.outputs["features"]),
-                    TOL["matching_encoder"])]
+                    tol["matching_encoder"])]
   for name in sorted(vf.intermediates):
     base, _, sample = name.partition("__sample")
     if base not in MATCHING_INTERMEDIATES:
@@ -633,11 +655,11 @@ def matching_encoder_checks(vf: common.VectorFile) -> list[Check]:
     if sample:
       got = got[int(sample):int(sample) + 1]
     checks.append(compare(name, got, nchw_to_nhwc(vf.intermediates[name]),
-                          TOL["matching_encoder"]))
+                          tol["matching_encoder"]))
   return checks
 
 
-def cost_volume_checks(vf: common.VectorFile) -> list[Check]:
+def cost_volume_checks(vf: common.VectorFile, tol: Mapping[str, Tol] = TOL) -> list[Check]:
   """CostVolume (MVSAnywhere's view-agnostic MLP volume) against a cost_volume vector file."""
   inp = vf.inputs
   b, n = inp["src_feats"].shape[:2]
@@ -653,13 +675,14 @@ def cost_volume_checks(vf: common.VectorFile) -> list[Check]:
   st = near_stationary(vf)
   out = vf.outputs
   cost_ref = out["cost_volume"]
-  checks = [compare("cost_volume", np.moveaxis(cost, -1, 1), cost_ref, TOL["cost_volume"])]
+  checks = [compare("cost_volume", np.moveaxis(cost, -1, 1), cost_ref, tol["cost_volume"],
+                    stationary=st)]
   checks.append(compare("depth_planes", np.broadcast_to(
       aux["depth_planes"][:, :, None, None], out["depth_planes"].shape), out["depth_planes"],
-                        TOL["depth_planes_set"]))
+                        tol["depth_planes_set"]))
   top2 = np.sort(cost_ref, axis=1)[:, -2:]
   checks.append(compare("lowest_cost", aux["lowest_cost"], out["lowest_cost"],
-                        TOL["depth_planes_set"], where=(top2[:, 1] - top2[:, 0]) > NEAR_TIE,
+                        tol["depth_planes_set"], where=(top2[:, 1] - top2[:, 0]) > NEAR_TIE,
                         max_bad_fraction=np.where(st, NEAR_STATIONARY_FLIPS, 0.0),
                         note="as a plane, near ties skipped"))
   checks.append(exact("overall_mask", aux["overall_mask"].astype(np.float32),
@@ -667,10 +690,11 @@ def cost_volume_checks(vf: common.VectorFile) -> list[Check]:
   for name in sorted(vf.intermediates):
     if name in ("mlp_input", "mlp_output"):
       checks.append(compare(name, aux[name], vf.intermediates[name],
-                            TOL["mlp_input" if name == "mlp_input" else "cost_volume"]))
+                            tol["mlp_input" if name == "mlp_input" else "cost_volume"],
+                            stationary=st))
     elif name.startswith("pose_distance_raw/"):
       checks.append(compare(name, aux["pose_distance_raw"][name.split("/", 1)[1]],
-                            vf.intermediates[name], TOL["pose_distance"]))
+                            vf.intermediates[name], tol["pose_distance"]))
     else:
       raise KeyError(f"parity: unknown cost-volume intermediate '{name}'")
   return checks
@@ -681,16 +705,19 @@ def cost_volume_checks(vf: common.VectorFile) -> list[Check]:
 # ------------------------------------------------------------------------------------------
 
 
-def file_checks(path: Any, *, as_drivemvs: bool = False, prompts: str = "none"
-                ) -> tuple[str, list[Check]]:
-  """(title, checks) for one vector file."""
+def file_checks(path: Any, *, as_drivemvs: bool = False, prompts: str = "none",
+                tol_scale: float = 1.0) -> tuple[str, list[Check]]:
+  """(title, checks) for one vector file, at the tolerances (`TOL`, or the release's) times
+  `tol_scale`."""
   vf = common.load_vector_file(path)
   from drivemvs_jax.tools import parity_release  # pylint: disable=g-import-not-at-top
   if parity_release.is_release_file(vf):
-    title, checks = parity_release.file_checks(path, vf)
+    title, checks = parity_release.file_checks(
+        path, vf, tol=scaled_tolerances(parity_release.TOL, tol_scale))
     if as_drivemvs:
       title += "\n   (--as drivemvs applies to MVSAnywhere full_model files only)"
     return title, checks
+  tol = scaled_tolerances(TOL, tol_scale)
   name = vector_set(vf, path)
   title = (f"== {path}: set={name} variant={vf.metadata.get('variant')} "
            f"seed={vf.metadata.get('seed')} build={vf.metadata.get('build')}")
@@ -699,13 +726,13 @@ def file_checks(path: Any, *, as_drivemvs: bool = False, prompts: str = "none"
     title += (f"\n   model={'vectors_drivemvs (new branches at zero init)' if as_drivemvs else 'vectors'}"
               f", prompts={prompts}, near-stationary samples={np.flatnonzero(run.stationary).tolist()}"
               f"\n   conversion: {str(run.report).replace(chr(10), '; ')}")
-    return title, full_model_checks(run)
+    return title, full_model_checks(run, tol)
   if as_drivemvs:
     title += "\n   (--as drivemvs applies to full_model files only; module set run as is)"
   runner: dict[str, Callable[[common.VectorFile], list[Check]]] = {
       "dinov2": dinov2_checks, "dpt_head": dpt_head_checks,
       "matching_encoder": matching_encoder_checks, "cost_volume": cost_volume_checks}
-  return title, runner[name](vf)
+  return title, runner[name](vf, tol)
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -719,12 +746,18 @@ def main(argv: Sequence[str] | None = None) -> int:
                            "DriveMVS with every branch on at zero init")
   parser.add_argument("--prompts", choices=("none", "random"), default="none",
                       help="full_model files: prompts in the batch (none = all invalid)")
+  parser.add_argument("--tol_scale", type=float, default=1.0,
+                      help="multiply every tolerance (about 10x this port's float32 error on "
+                           "XLA:CPU) by this, e.g. for GPU matmul precision; exact checks stay "
+                           "exact")
   args = parser.parse_args(argv)
+  if not args.tol_scale > 0:
+    parser.error(f"--tol_scale must be > 0, found {args.tol_scale}")
   all_ok = True
   for path in args.files:
     try:
       title, checks = file_checks(path, as_drivemvs=args.as_model == "drivemvs",
-                                  prompts=args.prompts)
+                                  prompts=args.prompts, tol_scale=args.tol_scale)
     except (OSError, KeyError, ValueError) as e:
       print(f"== {path}: ERROR {type(e).__name__}: {e}")
       all_ok = False

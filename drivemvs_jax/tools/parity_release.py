@@ -18,14 +18,15 @@ modes file's prompt modes are applied to the stored (full) inputs here, as the r
 `apply_prompt_mode`: `cur_only` zeroes the source prompts, `src_only` the reference one,
 `none` both.
 
-Tolerances (vectors README R.10), |got - ref| <= atol + rtol |ref|: token / feature outputs
-and intermediates 1e-4 + 1e-4; cost volumes and the hint MLP's input / output 1e-4 + 1e-4;
-logits and log depths 1e-4 absolute; depths 1e-4 relative; sky 1e-4 + 1e-4; ranges and depth
-planes 1e-6 relative; transfer, hints, masks exact. Exclusions: `lowest_cost` outside near
-ties (top-1 / top-2 costs within 1e-4); `depth_masked` where |sky - 0.5| > 1e-4; the refined
-logits outside `fragile_density_mask`; transferred samples within 1e-4 px of a pixel border
-may move by a pixel (none does in the public files). Frames whose largest source translation
-is below 1 cm are near-stationary and get R.10's looser tolerances.
+Tolerances (`TOL`), |got - ref| <= atol + rtol |ref|, at about 10x the float32 error measured
+on the public files (XLA:CPU): token / feature outputs and intermediates 2e-4, the decoder's
+feature maps 4e-4, cost volumes and the hint MLP's input / output 1e-4, logits and log depths
+7e-5, sky 2e-5 (all absolute); depths 5e-5 relative, ranges and depth planes 5e-6 relative;
+transfer, hints, masks exact. Exclusions: `lowest_cost` outside near ties (top-1 / top-2
+costs within 1e-4); `depth_masked` where |sky - 0.5| > 1e-4; the refined logits outside
+`fragile_density_mask`; transferred samples within 1e-4 px of a pixel border may move by a
+pixel (none does in the public files). Frames whose largest source translation is below 1 cm
+are near-stationary and get R.10's looser tolerances.
 """
 
 from __future__ import annotations
@@ -33,6 +34,7 @@ from __future__ import annotations
 import dataclasses
 import functools
 import pathlib
+from collections.abc import Mapping
 from typing import Any
 
 import jax
@@ -67,15 +69,22 @@ COMPONENT_TESTS = {
 }
 MODES = ("both", "cur_only", "src_only", "none")
 
-# Vectors README R.10; the near-stationary entries are its "near-stationary" column.
+# About 10x the float32 error the release form measures on the public release files (XLA:CPU,
+# every mode, rounded up to one significant digit; as `parity.TOL`), the measured max |err|
+# (max relative error for the rtol entries; the tensor that sets it) beside each. The
+# near-stationary entries are R.10's (no public frame is near-stationary).
 TOL = {
-    "features": Tol(1e-4, 1e-4),
-    "cost_volume": Tol(1e-4, 1e-4, (1e-2, 1e-4)),
-    "logits": Tol(1e-4, 0.0, (1e-3, 0.0)),
-    "depth": Tol(0.0, 1e-4, (0.0, 1e-3)),
-    "sky": Tol(1e-4, 1e-4),
-    "range": Tol(0.0, 1e-6),
-    "poses": parity.TOL["poses"],  # not in R.10: float32 products of 4x4 poses
+    # 1.4e-5 (cv_encoder/block11/patch_tokens; matching features 1.1e-5, mono tokens 4.2e-6,
+    # prompt tokens 7.2e-6)
+    "features": Tol(2e-4, 0.0),
+    "decoder_features": Tol(4e-4, 0.0),  # 3.6e-5 (decoder/path_1 and path_2, |ref| ~ 30)
+    # 9.2e-6 (none/cost_volume/with_hints; hint MLP input 5.5e-6, output 1.7e-6)
+    "cost_volume": Tol(1e-4, 0.0, (1e-2, 1e-4)),
+    "logits": Tol(7e-5, 0.0, (1e-3, 0.0)),  # 6.4e-6 (none/log_depth_pred_s0; refined 5.5e-6)
+    "depth": Tol(0.0, 5e-5, (0.0, 1e-3)),  # 4.4e-6 relative (depth_masked_pred_s0)
+    "sky": Tol(2e-5, 0.0),  # 1.6e-6 (src_only/sky_pred_s0)
+    "range": Tol(0.0, 5e-6),  # 4.7e-7 relative (none/cost_volume/depth_planes_bd)
+    "poses": parity.TOL["poses"],  # 0 (relative_poses/*: the same float32 products)
 }
 BORDER_PX = 1e-4  # transferred samples this close to a pixel border may land one pixel off
 FRAGILE_DENSITY = 1e-6  # the refiner's upsampled densities in (0, this) are "fragile" (R.10)
@@ -297,7 +306,8 @@ def _border_samples(vf: common.VectorFile, run: ReleaseRun) -> np.ndarray:
   return mask
 
 
-def release_checks(run: ReleaseRun, prefix: str = "") -> list[Check]:
+def release_checks(run: ReleaseRun, prefix: str = "", tol: Mapping[str, Tol] = TOL
+                   ) -> list[Check]:
   """Every output and intermediate of the run's mode (names under `prefix`, e.g. 'none/')."""
   vf, out = run.vf, run.out
   ref_out = {k[len(prefix):]: v for k, v in vf.outputs.items() if k.startswith(prefix)}
@@ -307,8 +317,8 @@ def release_checks(run: ReleaseRun, prefix: str = "") -> list[Check]:
   st = run.stationary
   checks: list[Check] = []
 
-  def cmp(name, got, want, tol, **kw):
-    checks.append(compare(prefix + name, got, want, TOL[tol], stationary=st, **kw))
+  def cmp(name, got, want, key, **kw):
+    checks.append(compare(prefix + name, got, want, tol[key], stationary=st, **kw))
 
   # Outputs.
   for i in range(4):
@@ -378,7 +388,7 @@ def release_checks(run: ReleaseRun, prefix: str = "") -> list[Check]:
   for name in ("prompt_min_per_clip", "prompt_max_per_clip"):
     checks.append(exact(prefix + f"depth_range/{name} is NaN", np.isnan(rule[name]), ~has))
     checks.append(compare(prefix + f"depth_range/{name}", np.where(has, rule[name], 0.0),
-                          np.where(has, ref[f"depth_range/{name}"], 0.0), TOL["range"],
+                          np.where(has, ref[f"depth_range/{name}"], 0.0), tol["range"],
                           note="clips without a prompt: NaN, checked above"))
   checks.append(exact(prefix + "depth_range/has_prompt_per_clip",
                       rule["has_prompt_per_clip"].astype(np.float32),
@@ -433,7 +443,7 @@ def release_checks(run: ReleaseRun, prefix: str = "") -> list[Check]:
     key = name[len("decoder/"):]
     if key.endswith("_rn"):
       key = f"layer_{key[len('layer'):-len('_rn')]}_rn"
-    cmp(name, _nchw(dec[key]), ref[name], "features")
+    cmp(name, _nchw(dec[key]), ref[name], "decoder_features")
   for i in range(4):
     name = f"decoder_raw/log_depth_pred_s{i}_b1hw"
     if name in ref:
@@ -465,7 +475,7 @@ def _check_nothing_left_out(vf: common.VectorFile, prefix: str, checks: list[Che
                    f"check: {missing}")
 
 
-def depth_range_checks(vf: common.VectorFile) -> list[Check]:
+def depth_range_checks(vf: common.VectorFile, tol: Mapping[str, Tol] = TOL) -> list[Check]:
   """`release_depth_range` against the release's `estimate_depth_range` (R.9.5: modes auto
   and prompt, which are the same rule, and heuristic, which never reads prompts)."""
   inp = vf.inputs
@@ -480,18 +490,18 @@ def depth_range_checks(vf: common.VectorFile) -> list[Check]:
     prompts = (cur, transfer) if mode != "heuristic" else (np.zeros_like(cur),) * 2
     d_min, d_max, rule = jax.tree.map(np.asarray, fn(src_T_ref, src_fx, width, *prompts, t))
     checks.append(compare(f"{mode}/min_depth", d_min, vf.outputs[f"{mode}/min_depth"],
-                          TOL["range"]))
+                          tol["range"]))
     checks.append(compare(f"{mode}/max_depth", d_max, vf.outputs[f"{mode}/max_depth"],
-                          TOL["range"]))
+                          tol["range"]))
     if mode == "auto":
       ref = vf.intermediates
       for name in ("heuristic_min_per_frame", "heuristic_max_per_frame"):
-        checks.append(compare(name, rule[name], ref[name], TOL["range"]))
+        checks.append(compare(name, rule[name], ref[name], tol["range"]))
       has = np.isfinite(ref["prompt_min_per_clip"])
       for name in ("prompt_min_per_clip", "prompt_max_per_clip"):
         checks.append(exact(f"{name} is NaN", np.isnan(rule[name]), ~has))
         checks.append(compare(name, np.where(has, rule[name], 0.0),
-                              np.where(has, ref[name], 0.0), TOL["range"],
+                              np.where(has, ref[name], 0.0), tol["range"],
                               note="clips without a prompt: NaN, checked above"))
       checks.append(exact("has_prompt_per_clip", rule["has_prompt_per_clip"].astype(np.float32),
                           ref["has_prompt_per_clip"]))
@@ -507,8 +517,9 @@ def file_modes(vf: common.VectorFile) -> list[tuple[str, str]]:
   return [(vf.metadata["build"].get("mode", "both"), "")]
 
 
-def file_checks(path: Any, vf: common.VectorFile | None = None) -> tuple[str, list[Check]]:
-  """(title, checks) of one release vector file (every mode it holds)."""
+def file_checks(path: Any, vf: common.VectorFile | None = None, tol: Mapping[str, Tol] = TOL
+                ) -> tuple[str, list[Check]]:
+  """(title, checks) of one release vector file (every mode it holds), at `tol`."""
   vf = common.load_vector_file(path) if vf is None else vf
   name = vf.metadata.get("set")
   title = (f"== {path}: release set={name} ({vf.metadata.get('release')}) "
@@ -517,7 +528,7 @@ def file_checks(path: Any, vf: common.VectorFile | None = None) -> tuple[str, li
     raise ValueError(f"{path}: a release weights file (no inputs); run the sample files that "
                      "name it in 'params_file'")
   if name == DEPTH_RANGE_SET:
-    return title + "\n   models.depth_range.release_depth_range", depth_range_checks(vf)
+    return title + "\n   models.depth_range.release_depth_range", depth_range_checks(vf, tol)
   if name not in SAMPLE_SETS:
     where = COMPONENT_TESTS.get(name)
     raise ValueError(f"{path}: release set {name!r}: this tool runs the release sets "
@@ -528,7 +539,7 @@ def file_checks(path: Any, vf: common.VectorFile | None = None) -> tuple[str, li
   for mode, prefix in file_modes(vf):
     run = run_release(vf, mode, path=path)
     report = run.report
-    checks += release_checks(run, prefix)
+    checks += release_checks(run, prefix, tol)
   title += (f"\n   model=release_vectors (model.form='release') at the file's widths, "
             f"depth_range_mode='release', modes={[m for m, _ in file_modes(vf)]}"
             f"\n   weights: {weights_path(path, vf).name}; conversion: "

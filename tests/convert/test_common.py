@@ -1,6 +1,9 @@
 """Tests for drivemvs_jax.convert.common: loaders, layout conversions, KeyMapper report."""
 
 import importlib.util
+import pathlib
+import sys
+import types
 
 import flax.linen as nn
 import jax
@@ -127,11 +130,46 @@ def test_corrupt_weights_files_are_named_with_what_was_expected(tmp_path):
   assert common.load_state_dict(tmp_path / "good.npz")["w"].shape == (64,)
 
 
-@pytest.mark.skipif(importlib.util.find_spec("torch") is not None, reason="torch installed")
-def test_torch_files_without_torch_give_install_hint(tmp_path):
-  (tmp_path / "m.ckpt").write_bytes(b"\0")
-  with pytest.raises(ImportError, match=r"pip install drivemvs_jax\[torch\]"):
-    common.load_state_dict(tmp_path / "m.ckpt")
+@pytest.mark.parametrize("name", ["m.ckpt", "m.pth"])
+def test_torch_files_without_torch_give_install_hint(tmp_path, monkeypatch, name):
+  # As on a machine without torch, whether or not this one has it (None in sys.modules makes
+  # `import torch` raise ImportError).
+  monkeypatch.setitem(sys.modules, "torch", None)
+  (tmp_path / name).write_bytes(b"\0")
+  with pytest.raises(ImportError, match=r"pip install drivemvs_jax\[torch\]") as info:
+    common.load_state_dict(tmp_path / name)
+  assert str(tmp_path / name) in str(info.value)
+
+
+def test_pth_tar_without_torch_names_its_format(tmp_path, monkeypatch):
+  monkeypatch.setitem(sys.modules, "torch", None)  # as on a machine without torch
+  (tmp_path / "resnet18_lpf4_finetune.pth.tar").write_bytes(b"\0")
+  with pytest.raises(ImportError, match=r"\(\.pth\.tar\) needs PyTorch.*drivemvs_jax\[torch\]"):
+    common.load_state_dict(tmp_path / "resnet18_lpf4_finetune.pth.tar")
+
+
+def test_pth_tar_is_read_as_a_torch_checkpoint(tmp_path, monkeypatch):
+  """`resnet18_lpf4_finetune.pth.tar` (the README's conversion input) goes to torch.load, and
+  its `{"epoch", "arch", "state_dict"}` wrapper is unwrapped; a bare `.tar` stays rejected."""
+  calls = []
+  weights = {"conv1.weight": np.arange(12, dtype=np.float64).reshape(1, 3, 2, 2),
+             "bn1.num_batches_tracked": np.zeros((), np.int64)}
+
+  def fake_load(path, map_location=None, weights_only=None):
+    calls.append((pathlib.Path(path).name, map_location, weights_only))
+    return {"epoch": 90, "arch": "resnet18_lpf4", "state_dict": weights}
+
+  monkeypatch.setitem(sys.modules, "torch", types.SimpleNamespace(load=fake_load))
+  path = tmp_path / "resnet18_lpf4_finetune.PTH.TAR"
+  path.write_bytes(b"\0")
+  got = common.load_state_dict(path)
+  assert calls == [("resnet18_lpf4_finetune.PTH.TAR", "cpu", True)]
+  assert set(got) == set(weights) and got["conv1.weight"].dtype == np.float32
+  np.testing.assert_array_equal(got["conv1.weight"], weights["conv1.weight"])
+  (tmp_path / "archive.tar").write_bytes(b"\0")
+  with pytest.raises(ValueError, match=r"archive\.tar: unsupported weights format '\.tar'.*"
+                     r"'\.pth\.tar'"):
+    common.load_state_dict(tmp_path / "archive.tar")
 
 
 def test_unwrap_lightning_nesting():

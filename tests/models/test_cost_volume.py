@@ -195,7 +195,7 @@ def test_full_model_pass0_encoder_and_cost_volume(path):
   feats = np.asarray(jax.jit(me.MatchingEncoder().apply)(enc_vars, images))
   feats = feats.reshape((b, 1 + n) + feats.shape[1:])
   checks = [parity_tool.compare(name, got, parity_tool.nchw_to_nhwc(inter[name]),
-                                TOL["matching_encoder"])
+                                TOL["matching_feats"])  # as the parity tool's full-model run
             for name, got in (("matching_feats_cur", feats[:, 0]),
                               ("matching_feats_src", feats[:, 1:]))]
 
@@ -213,8 +213,9 @@ def test_full_model_pass0_encoder_and_cost_volume(path):
       inp["src_K_matching"][:, :, :3, :3], src_T_ref.astype(np.float32),
       ref_T_src.astype(np.float32), np.ones((b, n), bool),
       inter["pass0/min_depth"].reshape(b), inter["pass0/max_depth"].reshape(b))
-  # README §7: atol 1e-3, or 1e-2 for a near-stationary sample (largest baseline below 1 cm),
-  # whose reprojection is ill-conditioned even in the float32 reference.
+  # TOL["full_cost_volume"]: 2e-4 (10x the measured 1.6e-5), or README §7's 1e-2 for a
+  # near-stationary sample (largest baseline below 1 cm), whose reprojection is ill-conditioned
+  # even in the float32 reference.
   baseline = np.linalg.norm(ref_T_src[..., :3, 3], axis=-1).max(axis=1)  # [B]
   checks.append(parity_tool.compare("pass0/cost_volume", np.transpose(cost, (0, 3, 1, 2)),
                                     inter["pass0/cost_volume"], TOL["full_cost_volume"],

@@ -19,7 +19,12 @@ from drivemvs_jax.models import dpt
 
 DATA = pathlib.Path(__file__).resolve().parents[1] / "data"
 FULL_FILES = sorted(DATA.glob("full_model_*.safetensors"))
-TOL = dict(atol=1e-3, rtol=1e-3)  # vectors README §7: full_model mono / CV tokens
+# About 10x the measured float32 error (XLA:CPU, public file, both passes, both layouts): CV
+# block outputs 5.3e-6 (|ref| <= 12), their cls tokens 3.8e-6, block-0 input 3.1e-6, patch
+# embedding 2.9e-6, fuser outputs 1.4e-6; the DPT logits on the CV outputs 8.6e-6 (sky s1;
+# depth 7.4e-6).
+TOL = dict(atol=6e-5, rtol=0.0)
+LOGIT_TOL = dict(atol=9e-5, rtol=0.0)
 CV_BLOCKS = (2, 5, 8, 11)
 
 
@@ -119,10 +124,10 @@ def test_dpt_head_on_cv_outputs_matches_decoder_raw(cv):
   for i in range(4):
     np.testing.assert_allclose(np.asarray(out["depth_logits"][i]),
                                ref[f"pass0/decoder_raw/log_depth_pred_s{i}_b1hw"][:, 0],
-                               err_msg=f"depth s{i}", **TOL)
+                               err_msg=f"depth s{i}", **LOGIT_TOL)
     np.testing.assert_allclose(np.asarray(out["sky_logits"][i]),
                                ref[f"pass0/decoder_raw/sky_pred_s{i}_b1hw"][:, 0],
-                               err_msg=f"sky s{i}", **TOL)
+                               err_msg=f"sky s{i}", **LOGIT_TOL)
 
 
 def test_mvsanywhere_converter_one_pass(cv):

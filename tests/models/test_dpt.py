@@ -1,7 +1,7 @@
 """MVSAnywhere DPT head parity with the reference vectors, converter and the temporal hook.
 
 The patch grid and widths come from each vector file (hidden variants run too when present).
-Outputs and intermediates are compared by `drivemvs_jax.tools.parity` (vectors README §7).
+Outputs and intermediates are compared by `drivemvs_jax.tools.parity` (`parity.TOL`).
 """
 import pathlib
 import types

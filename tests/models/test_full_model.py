@@ -3,7 +3,7 @@
 For every `tests/data/full_model_*.safetensors` (hidden variants use other sizes and a
 near-stationary sample): DriveMVS built from the file's metadata (`vectors` variant), weights
 converted from `params/`, run with MVSAnywhere's heuristic range and one refinement, and every
-output and intermediate compared with the vectors README §7 tolerances and exclusions
+output and intermediate compared at `parity.TOL` with the vectors README §7 exclusions
 (`drivemvs_jax.tools.parity` holds the comparison, shared with the parity tool). Then the same
 file through DriveMVS with every branch on at zero init (`vectors_drivemvs`), with and without
 prompts (issue 5's zero-init equivalence), and the converted checkpoint through Orbax.

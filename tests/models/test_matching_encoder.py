@@ -2,7 +2,7 @@
 
 Every `matching_encoder_*.safetensors` in tests/data is checked (the hidden variant uses
 other sizes); sizes are read from the file. The output and every intermediate are compared by
-`drivemvs_jax.tools.parity` (vectors README §7 tolerances, atol + rtol |ref|).
+`drivemvs_jax.tools.parity` (`parity.TOL`, atol + rtol |ref|).
 """
 
 import functools

@@ -104,15 +104,15 @@ def test_release_parity(release):
   assert outside.all()  # R.10: the public file has no fragile pixel
   # Measured max |diff|: refined 3.1e-6, correction 3.1e-6 (logits, |ref| <= 3.7);
   # pyramid means 4.8e-7, densities 6e-8; stem_input 5.7e-6 (|ref| <= 80); stem / blocks
-  # 2.7e-5 (|ref| <= 35); head 3.8e-6; blend weights 1e-6. R.10: logits atol 1e-4, rtol 0;
-  # intermediates atol 1e-4 + rtol 1e-4.
+  # 2.7e-5 (|ref| <= 35); head 3.8e-6; blend weights 1e-6. Tolerances about 10x that (R.10
+  # suggests logits atol 1e-4, intermediates atol 1e-4 + rtol 1e-4).
   np.testing.assert_allclose(np.asarray(release["refined"])[outside],
-                             vf.outputs["refined_b1hw"][:, 0][outside], rtol=0, atol=1e-4)
+                             vf.outputs["refined_b1hw"][:, 0][outside], rtol=0, atol=4e-5)
   np.testing.assert_allclose(np.asarray(aux["correction"])[outside],
                              vf.intermediates["correction_b1hw"][:, 0][outside], rtol=0,
-                             atol=1e-4)
-  close = lambda got, want: np.testing.assert_allclose(np.asarray(got), want, rtol=1e-4,
-                                                       atol=1e-4)
+                             atol=4e-5)
+  close = lambda got, want: np.testing.assert_allclose(np.asarray(got), want, rtol=0,
+                                                       atol=3e-4)
   for kind in range(KINDS):
     pyramid = nhwc(vf.intermediates[f"kind{kind}/pyramid_b14hw"])
     maps = slice(kind * LEVELS, (kind + 1) * LEVELS)

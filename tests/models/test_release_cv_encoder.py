@@ -19,7 +19,9 @@ from drivemvs_jax.models import prompt_encoder
 from drivemvs_jax.tools import parity
 
 FILE = "release_cv_encoder_public.safetensors"
-TOL = parity.Tol(1e-4, 1e-4)  # vectors R.10: component token/feature outputs, intermediates
+# About 10x the measured max |diff| (XLA:CPU: <= 5.1e-6, the tests below; R.10 suggests
+# 1e-4 + 1e-4 |ref|).
+TOL = parity.Tol(6e-5, 0.0)
 FUSE_BLOCKS = (2, 5, 8, 11)
 MONO_LAYERS = (0, 2, 4, 5, 8, 11)  # img_feats/layerLL: 2 for the patchifier, 4 fused
 

@@ -14,10 +14,12 @@ from drivemvs_jax.models import cost_volume as cost_volume_lib
 from drivemvs_jax.tools import parity
 
 FILE = "release_hint_cost_volume_public.safetensors"
-# Vectors R.10: cost volumes and hint MLP input/output atol 1e-4 + rtol 1e-4; planes rtol 1e-6;
-# overall mask exact; lowest cost exact outside near ties (top-1 / top-2 within 1e-4).
-TOL_CV = parity.Tol(1e-4, 1e-4)
-TOL_PLANES = parity.Tol(0.0, 1e-6)
+# About 10x the measured max |diff| (test_release_hint_cost_volume_parity; R.10 suggests
+# 1e-4 + 1e-4 |ref| and planes 1e-6 relative): cost volumes and the hint MLP input / output
+# <= 8.8e-6, planes 3.3e-7 relative; overall mask exact; lowest cost exact outside near ties
+# (top-1 / top-2 within 1e-4).
+TOL_CV = parity.Tol(9e-5, 0.0)
+TOL_PLANES = parity.Tol(0.0, 4e-6)
 
 
 def _args(vf):

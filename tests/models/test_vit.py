@@ -4,7 +4,7 @@ Sizes (image, patch grid, widths, layer list) are read from each vector file, so
 variants (`*_hidden.safetensors`, other sizes) run through the same tests when present. The
 parity tests run with the blocks unrolled (`blocks_{i}`) and under `nn.scan` (`scan`: params
 stacked as `blocks_scan_0_{depth-1}`, converted into that layout from the template), and
-are compared with `drivemvs_jax.tools.parity` (vectors README §7 tolerances).
+are compared with `drivemvs_jax.tools.parity` (`parity.TOL`: about 10x the measured error).
 """
 import pathlib
 import types
