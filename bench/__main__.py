@@ -15,6 +15,9 @@ Rows (every number is measured in this run, on this machine):
   train      train-step throughput (examples/s) and compiled memory of the tiny and full
              configs, and the data pipeline's batches/s beside it
   sharded    the tiny train step on 1 vs 8 (virtual host) devices
+  fsdp       on paper, at scale: per-device compiled memory of configs/full.py's train step on
+             an 8-device FSDP mesh of fake host devices for global batches 8, 16, 32, and the
+             accelerators whose HBM holds it (`bench.train_memory --fsdp`; compiled, not run)
 
 The same script runs on a GPU host: JAX picks the accelerator, nothing else changes.
 """
@@ -67,12 +70,16 @@ def synthetic_batch(image_hw, frames, sources, batch=1, seed=0) -> dict[str, np.
 
 
 def _random_like(tree, seed=0):
-  """Random parameters of the right shapes (timing does not depend on the values)."""
-  leaves, treedef = jax.tree.flatten(tree)
-  keys = jax.random.split(jax.random.key(seed), len(leaves))
-  out = [0.02 * jax.random.normal(k, s.shape, s.dtype) if jnp.issubdtype(s.dtype, jnp.floating)
-         else jnp.zeros(s.shape, s.dtype) for k, s in zip(keys, leaves)]
-  return jax.tree.unflatten(treedef, out)
+  """Random parameters of the right shapes (timing does not depend on the values), drawn on
+  the host: drawing them with jax.random would compile one kernel per parameter shape."""
+  rng = np.random.default_rng(seed)
+
+  def draw(s):
+    if jnp.issubdtype(s.dtype, jnp.floating):
+      return jnp.asarray((0.02 * rng.standard_normal(s.shape)).astype(s.dtype))
+    return jnp.zeros(s.shape, s.dtype)
+
+  return jax.tree.map(draw, tree)
 
 
 def _model(variant: str, dtype: str = "float32", **model_overrides):
@@ -94,22 +101,31 @@ def _abstract_variables(model, batch):
 
 
 def forward_row(variant: str, image_hw, sources: int, frames: int, dtype: str,
-                repeats: int, peak: float, run: bool = True, **overrides) -> dict[str, Any]:
+                repeats: int, peak: float, run: bool = True, remeasure_peak: bool = True,
+                **overrides) -> dict[str, Any]:
+  """Compile time, XLA's FLOPs and memory, and (with `run`) the latency of one forward.
+
+  `matmul_gflop` is the traced forward's matrix products and convolutions with loops counted
+  as often as they run (`common.matmul_flops`); `gflop` is XLA's count (loop bodies once).
+  With `remeasure_peak`, the f32 matmul peak is measured again after the row and the higher
+  of it and `peak` is the one `fraction_of_peak` is taken against."""
   model = _model(variant, dtype, **overrides)
   batch = synthetic_batch(image_hw, frames, sources)
   abstract = _abstract_variables(model, batch)
   fwd = lambda v, b: model.apply(v, b, train=False)["depth"]
   spec = lambda x: jax.ShapeDtypeStruct(x.shape, x.dtype)
-  compiled, compile_s = common.compile_fn(fwd, abstract, jax.tree.map(spec, batch))
+  compiled, compile_s, matmul = common.compile_with_flops(fwd, abstract,
+                                                          jax.tree.map(spec, batch))
   row = {"variant": variant, "image_hw": list(image_hw), "sources": sources, "frames": frames,
          "dtype": dtype, "compile_s": compile_s, "gflop": common.flops(compiled) / 1e9,
-         **{k: v for k, v in common.memory(compiled).items()}}
+         "matmul_gflop": matmul / 1e9, **common.memory(compiled)}
   if run:
     variables = _random_like(abstract)
     t = common.time_compiled(compiled, variables, batch, warmup=1, repeats=repeats)
     # The peak is re-measured right after the row (on a shared machine the available compute
     # drifts); the higher of the two estimates is the limit this row is compared with.
-    peak = max(peak, common.matmul_peak(2048, jnp.float32, repeats=3)["flops_per_s"])
+    if remeasure_peak:
+      peak = max(peak, common.matmul_peak(2048, jnp.float32, repeats=3)["flops_per_s"])
     row.update(latency_ms=1e3 * t["median_s"], latency_min_ms=1e3 * t["min_s"],
                peak_gflops=peak / 1e9)
     if row["gflop"] > 0:
@@ -118,16 +134,18 @@ def forward_row(variant: str, image_hw, sources: int, frames: int, dtype: str,
   return row
 
 
-def _train_step_parts(config, batch: dict[str, np.ndarray], abstract: bool = False):
+def _train_step_parts(config, batch: dict[str, np.ndarray], abstract: bool = False,
+                      devices=None):
   """The training loop's jitted step, sharded state and batch for `config`
   (`train.builder.build_training`, without data, checkpoints or logging):
   (step, state, device batch, mesh).
 
   With `abstract`, state and batch are ShapeDtypeStructs on their shardings (to lower and
-  compile the step without initialising anything)."""
+  compile the step without initialising anything). `devices`: the mesh's devices (default
+  all; `config.mesh` must multiply to their number)."""
   from drivemvs_jax.train import builder  # pylint: disable=g-import-not-at-top
   from drivemvs_jax.train import sharding as sharding_lib  # pylint: disable=g-import-not-at-top
-  mesh = sharding_lib.make_mesh(config.mesh)
+  mesh = sharding_lib.make_mesh(config.mesh, devices)
   training = builder.build_training(config, batch, mesh, rng=jax.random.PRNGKey(0))
   if abstract:
     batch_sharding = sharding_lib.batch_sharding(mesh)
@@ -135,8 +153,25 @@ def _train_step_parts(config, batch: dict[str, np.ndarray], abstract: bool = Fal
                                             sharding=batch_sharding)
                     for k, v in batch.items()}
     return training.train_step, training.abstract_state(), device_batch, mesh
-  return (training.train_step, training.init_state(), sharding_lib.shard_batch(batch, mesh),
-          mesh)
+  return (training.train_step, _host_state(training.abstract_state()),
+          sharding_lib.shard_batch(batch, mesh), mesh)
+
+
+def _host_state(abstract_state, seed: int = 0):
+  """A train state on its shardings from host numbers: params N(0, 0.02), every other leaf
+  (step, Adam moments, BatchNorm statistics, rng) zero. Timing does not depend on the values,
+  and this skips compiling the initialiser (minutes for the full model on CPU)."""
+  rng = np.random.default_rng(seed)
+
+  def put(a, random: bool):
+    if random and jnp.issubdtype(a.dtype, jnp.floating):
+      x = (0.02 * rng.standard_normal(a.shape)).astype(a.dtype)
+    else:
+      x = np.zeros(a.shape, a.dtype)
+    return jax.device_put(x, a.sharding)
+
+  state = jax.tree.map(lambda a: put(a, False), abstract_state)
+  return state.replace(params=jax.tree.map(lambda a: put(a, True), abstract_state.params))
 
 
 def train_row(config_name: str, batch_size: int, repeats: int) -> dict[str, Any]:
@@ -144,16 +179,45 @@ def train_row(config_name: str, batch_size: int, repeats: int) -> dict[str, Any]
   loop's step and shardings, on every visible device)."""
   config = _load_config(config_name)
   config.train.batch_size = batch_size
+  return train_config_row(config, config_name, repeats)
+
+
+def train_model_flops(config, batch: dict[str, np.ndarray]) -> float:
+  """Model FLOPs of one train step: 3 x the matrix products and convolutions of the training
+  forward and loss (`common.matmul_flops`; the backward pass costs twice the forward), without
+  the recomputation that `model.remat` adds: what model-FLOP utilisation is taken against."""
+  import flax.linen as nn  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.models import drivemvs  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.train import step as step_lib  # pylint: disable=g-import-not-at-top
+  model = drivemvs.build_model(config.model)
+  spec = {k: jax.ShapeDtypeStruct(np.shape(v), np.asarray(v).dtype) for k, v in batch.items()}
+  variables = nn.meta.unbox(_abstract_variables(model, spec))
+  loss_fn = step_lib.model_loss_fn(model, config.loss)
+  params = variables["params"]
+  stats = variables.get("batch_stats", {})
+  jaxpr = jax.make_jaxpr(loss_fn)(params, stats, spec, jax.random.PRNGKey(0))
+  return 3.0 * common.matmul_flops(jaxpr)
+
+
+def train_config_row(config, label: str, repeats: int, devices=None,
+                     model_flops: bool = False) -> dict[str, Any]:
+  """`train_row` for a config object, on `devices` (default all; `config.mesh` must fit them).
+
+  `executed_gflop` counts the matrix products of the traced step (forward, backward and the
+  recomputation of rematerialised parts; `common.matmul_flops`); with `model_flops`, also
+  `model_gflop` (`train_model_flops`) and `step_s` of the median over `repeats` steps."""
+  batch_size = int(config.train.batch_size)
   h, w = config.data.image_hw
   batch = synthetic_batch((h, w), config.data.frames_per_clip, config.data.num_sources,
                           batch=batch_size)
-  step, state, device_batch, mesh = _train_step_parts(config, batch)
-  start = time.perf_counter()
-  compiled = step.lower(state, device_batch).compile()
-  compile_s = time.perf_counter() - start
-  row = {"config": config_name, "batch": batch_size, "compile_s": compile_s,
+  step, state, device_batch, mesh = _train_step_parts(config, batch, devices=devices)
+  compiled, compile_s, executed = common.compile_with_flops(step, state, device_batch)
+  row = {"config": label, "batch": batch_size, "compile_s": compile_s,
          "mesh": dict(mesh.shape), "gflop": common.flops(compiled) / 1e9,
+         "executed_gflop": executed / 1e9, "dtype": str(config.model.get("dtype", "float32")),
          **common.memory(compiled)}
+  if model_flops:
+    row["model_gflop"] = train_model_flops(config, batch) / 1e9
   batch = device_batch
   state, _ = compiled(state, batch)
   times = []
@@ -257,6 +321,10 @@ def print_table(results: dict[str, Any]) -> None:
     for r in results["data"]:
       print(f"| {r['config']} | {r['workers']} | {_fmt(r['batches_per_s'], 2)} | "
             f"{_fmt(r['examples_per_s'], 2)} |")
+  if results.get("fsdp"):
+    from bench import train_memory  # pylint: disable=g-import-not-at-top
+    print("\ncompile-only train step, per device (CPU backend, fake host devices):\n")
+    print(train_memory.format_fsdp_table(results["fsdp"]))
   if results.get("sharded"):
     print("\n| devices | step s | examples/s |")
     print("|---|---|---|")
@@ -273,17 +341,32 @@ def main(argv=None) -> int:
   parser.add_argument("--quick", action="store_true", help="headline rows only (~7 min on 2 CPU cores)")
   parser.add_argument("--json", default="", help="write the results here ('-' = stdout)")
   parser.add_argument("--only", default="", help="comma list of: peak,forward,memory,train,"
-                      "data,sharded")
+                      "data,sharded,fsdp")
   parser.add_argument("--repeats", type=int, default=0)
   parser.add_argument("--train-configs", default="")
   parser.add_argument("--train-batch", type=int, default=0)
+  parser.add_argument("--fsdp-config", default="configs/full.py",
+                      help="fsdp rows: the config whose train step is compiled")
+  parser.add_argument("--fsdp-devices", type=int, default=8, help="fsdp rows: fake devices")
+  parser.add_argument("--fsdp-batches", default="",
+                      help="fsdp rows: global batches (default devices x 1, 2, 4)")
   parser.add_argument("--quiet", action="store_true")
   args = parser.parse_args(argv)
 
   sections = set(filter(None, args.only.split(","))) or {"peak", "forward", "memory", "train",
-                                                          "data", "sharded"}
+                                                          "data", "sharded", "fsdp"}
   if args.quick and not args.only:
     sections = {"peak", "forward", "memory", "train", "data"}
+  from bench import train_memory  # pylint: disable=g-import-not-at-top
+  fsdp_batches = []
+  if "fsdp" in sections:
+    if args.fsdp_devices < 1:
+      parser.error(f"--fsdp-devices {args.fsdp_devices}: expected a positive device count")
+    try:
+      fsdp_batches = train_memory.parse_batches(args.fsdp_batches, args.fsdp_devices)
+    except ValueError as e:
+      parser.error(str(e).replace("--batches", "--fsdp-batches").replace("--fsdp ",
+                                                                         "--fsdp-devices "))
   repeats = args.repeats or (2 if args.quick else 5)
   dev = jax.devices()[0]
   results: dict[str, Any] = {"machine": {
@@ -371,6 +454,10 @@ def main(argv=None) -> int:
   if "sharded" in sections:
     log("sharded 1 vs 8 devices")
     results["sharded"] = sharded_rows(args.train_batch or 8)
+
+  if "fsdp" in sections:
+    results["fsdp"] = train_memory.fsdp_rows(args.fsdp_config, args.fsdp_devices,
+                                             fsdp_batches, log=log)
 
   if args.json == "-":
     print(json.dumps(results, default=float))

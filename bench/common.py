@@ -3,16 +3,21 @@
 Timing is wall clock of `jax.block_until_ready` around the call, the median over repeats after
 warm-up (the first call of a compiled function is slower). Compile time is measured separately
 by `lower().compile()`. FLOPs and memory come from XLA's own analyses of the compiled program,
-so they are the same numbers on any machine with the same backend.
+so they are the same numbers on any machine with the same backend. `matmul_flops` counts the
+matrix products and convolutions of the traced program instead, loops times their trip count:
+the model FLOPs that utilisation (achieved / matmul peak) is computed from.
 """
 
 from __future__ import annotations
 
+import math
+import resource
 import statistics
 import time
 from typing import Any, Callable
 
 import jax
+import jax.extend.core as jax_core
 import jax.numpy as jnp
 
 
@@ -75,3 +80,92 @@ def matmul_peak(n: int = 2048, dtype=jnp.float32, repeats: int = 5) -> dict[str,
 
 def gb(x: float) -> float:
   return x / 1e9
+
+
+# ------------------------------------------------------------------------------------------
+# Model FLOPs from the traced program (exact through loops, unlike XLA's cost analysis).
+# ------------------------------------------------------------------------------------------
+
+
+def _conv_flops(eqn) -> float:
+  """2 x output elements x (input channels per group x kernel taps) of one convolution."""
+  rhs = eqn.invars[1].aval.shape
+  spec = eqn.params["dimension_numbers"].rhs_spec  # (out feature, in feature, spatial...)
+  taps = math.prod(rhs[i] for i in spec[2:])
+  return 2.0 * math.prod(eqn.outvars[0].aval.shape) * rhs[spec[1]] * taps
+
+
+def matmul_flops(jaxpr) -> float:
+  """FLOPs of every matrix product and convolution in a (closed) jaxpr: 2 x output elements x
+  contracted size for `dot_general`, likewise for `conv_general_dilated`.
+
+  Unlike XLA's cost analysis (`flops`), loop bodies count as often as they run: a `scan` (also
+  `lax.map` and Flax's `nn.scan`) its `length` times; `cond` its most expensive branch;
+  `jax.checkpoint` regions and nested jits once. A `while_loop` with a data-dependent trip
+  count counts once (the model has none). Elementwise work is left out: this is the work a
+  matmul peak bounds, so achieved / peak is a utilisation.
+  """
+  jaxpr = getattr(jaxpr, "jaxpr", jaxpr)
+  total = 0.0
+  for eqn in jaxpr.eqns:
+    name = eqn.primitive.name
+    if name == "dot_general":
+      (lhs_contract, _), _ = eqn.params["dimension_numbers"]
+      lhs = eqn.invars[0].aval.shape
+      total += 2.0 * math.prod(eqn.outvars[0].aval.shape) * math.prod(
+          lhs[i] for i in lhs_contract)
+    elif name == "conv_general_dilated":
+      total += _conv_flops(eqn)
+    elif name == "cond":
+      total += max(matmul_flops(b) for b in eqn.params["branches"])
+    else:
+      inner = sum(matmul_flops(j) for j in jax_core.jaxprs_in_params(eqn.params))
+      total += inner * (eqn.params["length"] if name == "scan" else 1)
+  return total
+
+
+def compile_with_flops(fn: Callable, *args, **jit_kwargs) -> tuple[Any, float, float]:
+  """AOT-compiles `fn` (or an already jitted function) for `args` from one trace: (compiled,
+  compile seconds (trace + lower + compile), matmul FLOPs of the trace (`matmul_flops`))."""
+  jitted = fn if hasattr(fn, "trace") else jax.jit(fn, **jit_kwargs)
+  start = time.perf_counter()
+  traced = jitted.trace(*args)
+  compiled = traced.lower().compile()
+  return compiled, time.perf_counter() - start, matmul_flops(traced.jaxpr)
+
+
+# ------------------------------------------------------------------------------------------
+# Memory: what a run used, and which accelerators a compiled peak fits.
+# ------------------------------------------------------------------------------------------
+
+# HBM per device, bytes (vendor figures). What a program may use is less: the runtime keeps
+# some, and JAX on GPUs preallocates 75% of it by default (XLA_PYTHON_CLIENT_MEM_FRACTION).
+ACCELERATOR_MEMORY = {
+    "TPU v5e": 16 * 2**30,
+    "TPU v4": 32 * 2**30,
+    "A100-40GB": 40 * 2**30,
+    "A100-80GB": 80 * 2**30,
+    "H100-80GB": 80 * 2**30,
+}
+FIT_FRACTION = 0.9  # a compiled peak "fits" a device when it is at most this fraction of HBM
+
+
+def fits(peak_bytes: float | None, fraction: float = FIT_FRACTION) -> list[str]:
+  """The accelerators of `ACCELERATOR_MEMORY` whose HBM x `fraction` holds `peak_bytes`."""
+  if peak_bytes is None:
+    return []
+  return [name for name, hbm in ACCELERATOR_MEMORY.items() if peak_bytes <= fraction * hbm]
+
+
+def peak_memory(device=None) -> dict[str, Any]:
+  """The most memory this process has held so far: the device allocator's `peak_bytes_in_use`
+  on GPU / TPU; on CPU (no allocator statistics) the process's peak resident set instead.
+  Returns {'bytes', 'source'}."""
+  device = device or jax.local_devices()[0]
+  stats = device.memory_stats() if hasattr(device, "memory_stats") else None
+  if stats and "peak_bytes_in_use" in stats:
+    return {"bytes": float(stats["peak_bytes_in_use"]),
+            "source": f"{device.platform} peak_bytes_in_use"}
+  # ru_maxrss is KiB on Linux.
+  return {"bytes": 1024.0 * resource.getrusage(resource.RUSAGE_SELF).ru_maxrss,
+          "source": "host peak RSS (no device allocator statistics)"}
