@@ -21,6 +21,9 @@ Arguments:
 * `size=tiny`: configs/tiny.py's data and recipe with the release's model at the tiny widths
   (refiner hidden 8);
 * `size=vectors`: the widths of the release vectors (80x128, T=3, 3 sources, 32 planes);
+* `size=test`: `size=tiny` with the model at the `test` variant's widths (6-block ViTs of
+  width 32, 16 planes) on 64x96 images and a small synthetic world: the same code paths,
+  compiled in a fraction of the time (tests/train/test_release_end_to_end.py);
 plus `steps=N`, `batch=B`.
 """
 
@@ -82,15 +85,43 @@ def get_config(arg=None):
     # configs/tiny.py with the release's model: the same data, schedules and budget.
     tiny_args = f"steps={args.steps or 2000},batch={args.batch or 2}"
     config = ablation_config(tiny_args, _tiny_model)
+  elif args.size == "test":
+    tiny_args = f"steps={args.steps or 4},batch={args.batch or 2},size=64x96"
+    config = ablation_config(tiny_args, _test_model)
+    synthetic = config.data.sources.synthetic
+    synthetic.num_sequences = 2
+    synthetic.num_frames = 8
+    config.data.frame_cache_size = 64
+    config.train.log_every = 1
+    config.train.checkpoint_every = 2
+    config.train.eval_every = 0
+    config.train.eval_batches = 1
+    config.train.num_pictures = 1
   elif args.size == "vectors":
     config = base_config(variant="release_vectors", image_hw=(80, 128), frames=3, sources=3,
                          batch_size=args.batch or 1, num_steps=args.steps or 1000)
     config.data.sources.synthetic.image_hw = (80, 128)
   else:
-    raise ValueError(f"configs/release.py: size must be full, tiny or vectors, got "
+    raise ValueError(f"configs/release.py: size must be full, tiny, vectors or test, got "
                      f"{args.size!r}")
   return config
 
 
 def _tiny_model(config: ml_collections.ConfigDict) -> None:
   config.model = variants.model_config("release_tiny")
+
+
+def _test_model(config: ml_collections.ConfigDict) -> None:
+  """The release form at the `test` variant's widths (its switches stay the release's)."""
+  model = variants.model_config("release_tiny")
+  small = variants.model_config("test")
+  model.num_planes = small.num_planes
+  for part in ("matching", "mono", "patch_embed"):
+    model[part] = ml_collections.ConfigDict(small[part].to_dict())
+  for key in ("embed_dim", "depth", "num_heads", "mlp_ratio", "fuse_blocks", "output_blocks",
+              "spatial_radius"):
+    model.combiner[key] = small.combiner[key]
+  model.prompt_encoder.stage_channels = small.prompt_encoder.stage_channels
+  for key in ("features", "out_channels", "temporal_heads"):
+    model.decoder[key] = small.decoder[key]
+  config.model = model

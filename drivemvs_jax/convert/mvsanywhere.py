@@ -181,12 +181,23 @@ MVSA_SOURCES = {
 }
 # Parameters DriveMVS adds to MVSAnywhere (zero-initialised output projections and their
 # inputs); a converted MVSAnywhere checkpoint leaves them at the template's values.
-NEW_BRANCHES = (
+PAPER_NEW_BRANCHES = (
     r"params/prompt_encoder/.*",
     r"params/cost_volume/(abs_fc\d+|fusion_abs)/.*",
     r"params/combiner/(mono_sa|metric_sa|metric_ca)_\d+/.*",
     r"params/decoder/temporal_\d+/.*",
 )
+# What the release form (`model.form="release"`) adds besides the prompt encoder and the
+# temporal layers: the cost volume's prompt hint MLP (`hint_out` zero), the CV ViT's additive
+# prompt fusers (`fc2` zero) and the output-space prompt refiner (head conv kernel zero; its
+# bias is the release's blend prior, so with prompts the refiner moves s0 towards them at
+# init, and without prompts it is the identity).
+RELEASE_NEW_BRANCHES = (
+    r"params/cost_volume/(hint_fc\d+|hint_out)/.*",
+    r"params/combiner/prompt_fusers_\d+/.*",
+    r"params/prompt_refiner/.*",
+)
+NEW_BRANCHES = PAPER_NEW_BRANCHES + RELEASE_NEW_BRANCHES
 # Constant buffers of the MVSAnywhere training losses (not part of the network).
 _MVSA_LOSS_BUFFERS = (r"mv_depth_loss\..*", r"compute_normals\..*", r".*num_batches_tracked")
 
@@ -270,12 +281,16 @@ def convert_mvsanywhere_checkpoint(state_dict: Mapping[str, np.ndarray], *,
   Args:
     state_dict: flat PyTorch names -> arrays (`common.load_state_dict` unwraps Lightning's
       `state_dict`).
-    template: DriveMVS variables (`drivemvs.init_variables`); every converted tensor is
-      shape-checked against it. Its leaves for DriveMVS's own branches (`NEW_BRANCHES`:
-      prompt encoder, PACV absolute branch, TCC refinements, temporal layers) have no source
-      and are kept (zero-initialised output projections; listed in `report.new`); any other
-      template leaf without a source raises. Without a template the result holds exactly the
-      converted tensors (enough for the `mvsanywhere` / `vectors` variants).
+    template: DriveMVS variables (`drivemvs.init_variables`) of either form; every converted
+      tensor is shape-checked against it. Its leaves for DriveMVS's own branches
+      (`NEW_BRANCHES`: prompt encoder, temporal layers; in the paper form the PACV absolute
+      branch and the TCC refinements, in the release form (`model.form="release"`) the prompt
+      hint MLP, the additive prompt fusers and the prompt refiner) have no source and are
+      kept (zero-initialised output projections; every one of them is listed in
+      `report.new`); any other template leaf without a source raises. A template in the
+      scanned block layout (`scan_blocks=True`) gets its result in that layout. Without a
+      template the result holds exactly the converted tensors (enough for the `mvsanywhere` /
+      `vectors` variants).
 
   Returns:
     (variables, report); `report.unused` names source tensors that were not consumed.
@@ -283,7 +298,7 @@ def convert_mvsanywhere_checkpoint(state_dict: Mapping[str, np.ndarray], *,
   Raises:
     KeyError / ValueError naming the tensor: missing tensors, shape mismatches.
   """
-  tmpl = _template_tree(template)
+  tmpl, layout = vit_dpt.per_block_template(_template_tree(template))
   mapper = common.KeyMapper(state_dict, template=tmpl, source_name="MVSAnywhere checkpoint")
   map_matching_encoder(mapper, MVSA_SOURCES["matching_encoder"], "matching_encoder")
   map_cost_volume(mapper, MVSA_SOURCES["cost_volume"], "cost_volume")
@@ -294,8 +309,10 @@ def convert_mvsanywhere_checkpoint(state_dict: Mapping[str, np.ndarray], *,
   vit_dpt.map_cv_vit(mapper, "cost_volume_net.", "combiner", cv_depth,
                      num_fusers=_num_fusers(state_dict, "cost_volume_net."))
   vit_dpt.map_dpt_head(mapper, MVSA_SOURCES["decoder"], "decoder")
-  return _finish(mapper, tmpl, new_patterns=NEW_BRANCHES if tmpl is not None else (),
-                 allow_unused=_MVSA_LOSS_BUFFERS)
+  variables, report = _finish(mapper, tmpl,
+                              new_patterns=NEW_BRANCHES if tmpl is not None else (),
+                              allow_unused=_MVSA_LOSS_BUFFERS)
+  return vit_dpt.apply_block_layout(variables, layout), report
 
 
 def _require_template(template: Mapping[str, Any] | None, what: str) -> dict[str, Any]:
