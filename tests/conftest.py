@@ -9,6 +9,31 @@ _flags = os.environ.get("XLA_FLAGS", "")
 if "xla_force_host_platform_device_count" not in _flags:
   os.environ["XLA_FLAGS"] = (_flags + " --xla_force_host_platform_device_count=8").strip()
 os.environ.setdefault("TF_CPP_MIN_LOG_LEVEL", "3")
+# The suite is dominated by XLA compiles of small programs, and XLA's optimisation passes are
+# most of a compile: without them the model tests compile in about half the CPU time
+# (tests/models/test_drivemvs.py + tests/train/test_step.py: 282 s vs 522 s of CPU) and run
+# the same checks at the same tolerances (fusion and simplification reorder float32 arithmetic
+# within the parity tolerances). Set in the environment so that every subprocess a test starts
+# (train.py, eval.py, the multi-process runs) compiles the same way. DRIVEMVS_TEST_OPTIMIZED=1
+# runs the suite with XLA's default optimisations, as users run.
+if os.environ.get("DRIVEMVS_TEST_OPTIMIZED") != "1":
+  os.environ.setdefault("JAX_DISABLE_MOST_OPTIMIZATIONS", "1")
+
+# One persistent compilation cache per test session, shared by the in-process tests and every
+# subprocess they start: a program compiled once (the same model at the same shapes in several
+# test files, a train step in a resumed run) is loaded instead of compiled again. Removed at
+# exit; DRIVEMVS_TEST_JAX_CACHE (or JAX_COMPILATION_CACHE_DIR) keeps one across local reruns.
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+  import atexit  # pylint: disable=g-import-not-at-top
+  import shutil  # pylint: disable=g-import-not-at-top
+  import tempfile  # pylint: disable=g-import-not-at-top
+  _cache = os.environ.get("DRIVEMVS_TEST_JAX_CACHE")
+  if not _cache:
+    _cache = tempfile.mkdtemp(prefix="drivemvs_tests_jax_cache_")
+    atexit.register(shutil.rmtree, _cache, True)
+  os.environ["JAX_COMPILATION_CACHE_DIR"] = _cache
+# Only compiles that take a while are worth a cache entry (writing one costs time too).
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "1")
 
 import pathlib  # noqa: E402
 

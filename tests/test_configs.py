@@ -29,6 +29,7 @@ REQUIRED_TRAIN_KEYS = ("num_steps", "batch_size", "log_every", "checkpoint_every
     ("configs/ablations/std_off.py", None), ("configs/ablations/no_temporal_loss.py", None),
     ("configs/release.py", None), ("configs/release.py", "size=full,synthetic"),
     ("configs/release.py", "size=tiny"), ("configs/release.py", "size=vectors"),
+    ("configs/release.py", "size=test"),
 ])
 def test_configs_load_with_required_fields(path, arg):
   c = load(path, arg)

@@ -220,12 +220,7 @@ def workdir(tmp_path_factory):
   with checkpoint.Checkpointer(root / checkpoint.CHECKPOINT_SUBDIR, keep=None,
                                async_save=False) as ck:
     ck.save(1, {"step": np.int32(1), **variables}, force=True)
-  # Half the compile time (the flax examples' test habit). Both sides of every comparison
-  # below run the same compiled program: loads of one model share their jitted forward.
-  optimize = jax.config.read("jax_disable_most_optimizations")
-  jax.config.update("jax_disable_most_optimizations", True)
-  yield root
-  jax.config.update("jax_disable_most_optimizations", optimize)
+  return root
 
 
 FRAMES = 3  # of the clip: 2 windows of T = 2 (frame 1 in both)
