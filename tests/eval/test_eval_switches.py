@@ -362,30 +362,20 @@ def test_bad_switch_values_are_one_line_errors(key, value, choices, tmp_path):
   assert not (tmp_path / "metrics.json").exists()
 
 
-def test_eval_py_prints_a_bad_value_without_a_traceback(tmp_path):
+@pytest.mark.parametrize("override,message", [
+    ("--config.eval.depth_range=lidar", "eval.depth_range='lidar': expected one of auto"),
+    ("--config.eval.no_such_switch=1", "--config.eval.no_such_switch"),
+])
+def test_eval_py_prints_a_user_error_in_one_line(tmp_path, override, message):
   proc = subprocess.run(
       [sys.executable, str(ROOT / "eval.py"), "--config", str(ROOT / "configs" / "tiny.py"),
-       "--baseline", "constant", "--out", str(tmp_path / "o"),
-       "--config.eval.depth_range=lidar"], capture_output=True, text=True, cwd=ROOT,
-      timeout=300)
+       "--baseline", "constant", "--out", str(tmp_path / "o"), override],
+      capture_output=True, text=True, cwd=ROOT, timeout=300)
   assert proc.returncode == 2, proc.stderr[-2000:]
   assert "Traceback" not in proc.stderr
   last = proc.stderr.strip().splitlines()[-1]
-  assert last.startswith("eval.py: error: eval.depth_range='lidar': expected one of auto")
+  assert last.startswith(f"eval.py: error: {message}"), last
   assert not (tmp_path / "o" / "metrics.json").exists()
-
-
-def test_eval_py_names_an_unknown_config_field(tmp_path):
-  proc = subprocess.run(
-      [sys.executable, str(ROOT / "eval.py"), "--config", str(ROOT / "configs" / "tiny.py"),
-       "--baseline", "constant", "--out", str(tmp_path / "o"),
-       "--config.eval.no_such_switch=1"], capture_output=True, text=True, cwd=ROOT,
-      timeout=300)
-  assert proc.returncode == 2, proc.stderr[-2000:]
-  assert "Traceback" not in proc.stderr
-  last = proc.stderr.strip().splitlines()[-1]
-  assert last.startswith("eval.py: error: --config.eval.no_such_switch"), last
-  assert not (tmp_path / "o").exists()
 
 
 def test_host_heuristic_equals_the_models_jnp_heuristic():
