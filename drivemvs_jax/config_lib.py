@@ -122,12 +122,18 @@ def base_config(*, variant: str, image_hw: tuple[int, int], frames: int, sources
   config.train.eval_batches = 8
   config.train.num_pictures = 2
   config.train.seed = 0
-  config.train.tensorboard = False
+  # 'auto': TensorBoard events in W/tensorboard when tensorboardX is installed (the
+  # [tensorboard] extra); 'true' / 'false' force it (train/loop.py).
+  config.train.tensorboard = "auto"
+  # (start, count): a jax.profiler trace of steps start..start+count-1 in W/profile; (0, 0) off.
+  config.train.profile_steps = (0, 0)
   # Persistent XLA compilation cache ('' = off). Compiling the train step takes minutes on a
   # CPU; a cache folder (e.g. W/xla_cache) makes resumed runs and re-evaluations start fast.
   config.train.compilation_cache_dir = ""
   config.train.fsdp_min_size = 1024      # params smaller than this stay replicated under fsdp
-  config.train.check_finite_every = 1    # NaN/Inf guard period (steps)
+  # NaN/Inf guard period (steps); 0 = every step on CPU, every log_every steps on GPU/TPU
+  # (each check waits for the device to finish the step).
+  config.train.check_finite_every = 0
   config.train.async_checkpoints = True
   config.train.eval_seed = 0
 

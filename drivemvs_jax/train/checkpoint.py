@@ -99,6 +99,24 @@ def read_config(workdir: PathLike) -> ml_collections.ConfigDict:
 # ------------------------------------------------------------------------------------------
 
 
+class IteratorState:
+  """A data iterator's state captured now, to be saved later in place of the iterator.
+
+  The loop draws the next batch before it checkpoints the current step, so it saves the state
+  captured just after the step's own batch. Grain's checkpoint handler writes what
+  `get_state()` returns (bytes, for anything but a live Grain iterator) as the file's text;
+  for a Grain `DatasetIterator` that is the JSON the handler itself writes
+  (`json.dumps(state, indent=4)`), so a checkpoint restores into a fresh iterator as usual.
+  """
+
+  def __init__(self, iterator: Any):
+    state = iterator.get_state()
+    self._text = state if isinstance(state, bytes) else json.dumps(state, indent=4).encode()
+
+  def get_state(self) -> bytes:
+    return self._text
+
+
 class Checkpointer:
   """An Orbax CheckpointManager of (state, data iterator, config) items.
 
@@ -132,7 +150,10 @@ class Checkpointer:
 
   def save(self, step: int, state: PyTree, data_iter: Any = None, config: Any = None, *,
            force: bool = False) -> bool:
-    """Saves at `step` if the interval says so (or `force`); returns whether it saved."""
+    """Saves at `step` if the interval says so (or `force`); returns whether it saved.
+
+    `data_iter`: a Grain iterator (its state now) or an `IteratorState` captured earlier.
+    """
     items = {"state": ocp.args.StandardSave(state)}
     if data_iter is not None:
       items["data"] = grain.checkpoint.CheckpointSave(data_iter)
@@ -168,7 +189,13 @@ class Checkpointer:
     step_dir = self.directory / str(step)
     return {p.name for p in step_dir.iterdir() if p.is_dir()} if step_dir.exists() else set()
 
+  def reached_preemption(self, step: int) -> bool:
+    """Whether all processes reached JAX's preemption sync point at `step` (a SIGTERM came to
+    one of them; call after every step on every process). False without jax.distributed."""
+    return self.manager.reached_preemption(int(step))
+
   def wait(self):
+    """Blocks until every save has been committed."""
     self.manager.wait_until_finished()
 
   def close(self):

@@ -8,14 +8,45 @@ batch checks -> data -> model, optimizer, shardings and train step (`builder.bui
   W/metrics.jsonl              one JSON object per logged step (train) or eval
   W/checkpoints/<step>/        train state + Grain iterator state + config (Orbax)
   W/pictures/step_XXXXXX_<i>.png   eval pictures: image | GT depth | predicted depth | error
-  W/tensorboard/               only when config.train.tensorboard and tensorboardX is importable
+  W/tensorboard/               TensorBoard events (`train.tensorboard`, below)
+  W/profile/plugins/profile/<time>/   a `jax.profiler` trace (`train.profile_steps`, below)
 
 Running again in the same workdir resumes from its latest checkpoint exactly: the same batches,
 the same per-step keys (`fold_in(state.rng, step)`), the same losses.
 
+Preemption. A SIGTERM (what schedulers send before they evict a job) stops the loop after the
+step it interrupts: that step is checkpointed (train state + data iterator state, as a
+periodic save), the save is waited for until Orbax has committed it, one line is logged and
+`train_and_evaluate` returns normally (train.py exits 0). Running again resumes bit-identically.
+One process: a SIGTERM handler that only sets a flag, installed while the loop runs (the
+previous handler is restored after it); a SIGTERM during start-up or the first step's
+compilation acts after the first step. Several processes (jax.distributed initialised): JAX's
+preemption sync manager catches SIGTERM on any process and all processes agree on the step to
+stop at (Orbax's `CheckpointManager.reached_preemption`, asked after every step); where JAX's
+preemption service is disabled (`jax_enable_preemption_service=False`) each process's flag is
+all-gathered at the finite-check steps instead.
+
+Steps overlap with the input: the next batch is drawn and placed on the devices
+(`make_array_from_process_local_data`) after the current step is dispatched and before its
+metrics are read. A checkpoint holds the data iterator's state captured when its step's batch
+was drawn, not the iterator's (one batch further) state at save time.
+
 Config keys read beyond the base schema (with defaults): `train.compilation_cache_dir` (''),
-`train.fsdp_min_size` (1024), `train.check_finite_every` (1), `train.async_checkpoints` (True),
-`train.eval_seed` (0), `distributed` ('auto'), `distributed_timeout_s` (300).
+`train.fsdp_min_size` (1024), `train.async_checkpoints` (True), `train.eval_seed` (0),
+`distributed` ('auto'), `distributed_timeout_s` (300), and
+  train.check_finite_every (0)   NaN/Inf guard period in steps; 0 = every step on CPU and every
+                                 `log_every` steps on accelerators (each check waits for the
+                                 step to finish, which stalls an accelerator's queue);
+                                 logged steps and the last are always checked.
+  train.tensorboard ('auto')     'auto' (on when tensorboardX is importable: the
+                                 `[tensorboard]` extra), 'true' or 'false' (bools too): train
+                                 and eval scalars, per-group learning rates, the config as
+                                 text and the eval pictures, on process 0.
+  train.profile_steps ((0, 0))   (start, count): trace steps start .. start+count-1 (as logged,
+                                 from 1) with `jax.profiler` on process 0, each inside
+                                 `StepTraceAnnotation("train", step_num=step)`; count 0 = off.
+                                 The trace (`*.xplane.pb`, `*.trace.json.gz`) opens in
+                                 TensorBoard's profile plugin / XProf or Perfetto.
 """
 
 from __future__ import annotations
@@ -24,9 +55,12 @@ import copy
 import json
 import logging
 import pathlib
+import signal
+import threading
 import time
 from typing import Any, Mapping
 
+import cv2
 import jax
 import ml_collections
 import numpy as np
@@ -43,26 +77,106 @@ from drivemvs_jax.train import step as step_lib
 
 _log = logging.getLogger("drivemvs_jax.train")
 EVAL_METRICS = ("mae", "abs_rel", "tau")
+PROFILE_SUBDIR = "profile"
+TENSORBOARD_SUBDIR = "tensorboard"
+TENSORBOARD_INSTALL = "pip install 'drivemvs_jax[tensorboard]'"
 
 
 class NonFiniteError(FloatingPointError):
   """Raised when a step's loss, a loss term or the gradient norm is NaN/Inf."""
 
 
-class _MetricWriter:
-  """JSON lines in W/metrics.jsonl (+ TensorBoard when available); process 0 writes."""
+class TrainConfigError(sharding_lib.LayoutError):
+  """A `train.*` value the loop cannot use; the message is one line naming the key and what
+  was expected. (A LayoutError: train.py reports those as one line with exit status 2.)"""
 
-  def __init__(self, workdir: pathlib.Path, tensorboard: bool):
+
+# ------------------------------------------------------------------------------------------
+# train.* settings
+# ------------------------------------------------------------------------------------------
+
+_TRUE = ("true", "on", "yes", "1")
+_FALSE = ("false", "off", "no", "0")
+
+
+def resolve_tensorboard(value: Any) -> str:
+  """'auto' | 'on' | 'off' of `train.tensorboard` (a bool, or a string such as 'auto',
+  'true', 'false' as the command line gives it)."""
+  if isinstance(value, (bool, np.bool_)):
+    return "on" if value else "off"
+  text = str(value).strip().lower()
+  if text == "auto":
+    return "auto"
+  if text in _TRUE:
+    return "on"
+  if text in _FALSE:
+    return "off"
+  raise TrainConfigError(f"config.train.tensorboard={value!r}: expected 'auto' (on when "
+                         "tensorboardX is installed), 'true' or 'false'")
+
+
+def resolve_check_finite_every(value: Any, log_every: int, backend: str) -> int:
+  """The finite-check period of `train.check_finite_every`: itself when positive; 0 = every
+  step on CPU (`backend`, as `jax.default_backend()` names it), every `log_every` steps on
+  accelerators, where each check waits for the step and so empties the device's queue."""
+  if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+    raise TrainConfigError(f"config.train.check_finite_every={value!r}: expected a whole "
+                           "number of steps >= 1, or 0 (every step on CPU, every log_every "
+                           "steps on accelerators)")
+  if value > 0:
+    return int(value)
+  return 1 if backend == "cpu" else max(int(log_every), 1)
+
+
+def resolve_profile_steps(value: Any) -> tuple[int, int]:
+  """(start, count) of `train.profile_steps`; count 0 = no trace."""
+  try:
+    start, count = (int(v) for v in value)
+    ok = all(not isinstance(v, bool) and int(v) == v for v in value)
+  except (TypeError, ValueError):
+    ok = False
+  if not ok or count < 0 or (count > 0 and start < 1):
+    raise TrainConfigError(f"config.train.profile_steps={value!r}: expected (start, count) "
+                           "whole numbers, start >= 1 (steps count from 1 as logged), e.g. "
+                           "(10, 5) for steps 10-14; (0, 0) = off")
+  return start, count
+
+
+# ------------------------------------------------------------------------------------------
+# Metrics, pictures, profile
+# ------------------------------------------------------------------------------------------
+
+
+class _MetricWriter:
+  """JSON lines in W/metrics.jsonl (+ TensorBoard in W/tensorboard); process 0 writes.
+
+  TensorBoard (`tensorboard` as `resolve_tensorboard` reads it): train metrics as
+  `train/<name>` (`lr/<group>` and `eval/<name>` keep their names), the config as text once,
+  eval pictures as images.
+  """
+
+  def __init__(self, workdir: pathlib.Path, tensorboard: Any, config: Any = None):
     self.active = jax.process_index() == 0
     self.path = workdir / "metrics.jsonl"
     self.tb = None
-    if self.active and tensorboard:
-      try:
-        from tensorboardX import SummaryWriter  # pylint: disable=g-import-not-at-top
-        self.tb = SummaryWriter(str(workdir / "tensorboard"))
-      except ImportError:
-        _log.warning("config.train.tensorboard=True but tensorboardX is not installed; "
-                     "writing metrics.jsonl only")
+    mode = resolve_tensorboard(tensorboard)
+    if not self.active or mode == "off":
+      return
+    try:
+      from tensorboardX import SummaryWriter  # pylint: disable=g-import-not-at-top
+    except ImportError:
+      if mode == "on":
+        _log.warning("config.train.tensorboard=true but tensorboardX is not installed (%s); "
+                     "writing metrics.jsonl only", TENSORBOARD_INSTALL)
+      else:
+        _log.info("TensorBoard off: tensorboardX is not installed (%s)", TENSORBOARD_INSTALL)
+      return
+    self.tb = SummaryWriter(str(workdir / TENSORBOARD_SUBDIR))
+    if config is not None:
+      # Markdown: an indented block renders verbatim.
+      text = json.dumps(ckpt_lib.config_to_dict(config), indent=2, sort_keys=True)
+      self.tb.add_text("config", "\n".join("    " + line for line in text.splitlines()), 0)
+    _log.info("TensorBoard events in %s", workdir / TENSORBOARD_SUBDIR)
 
   def write(self, step: int, values: Mapping[str, Any], **extra):
     if not self.active:
@@ -72,11 +186,26 @@ class _MetricWriter:
       f.write(json.dumps(row) + "\n")
     if self.tb is not None:
       for k, v in values.items():
-        self.tb.add_scalar(k, float(v), int(step))
+        self.tb.add_scalar(k if "/" in k else f"train/{k}", float(v), int(step))
+
+  def images(self, step: int, paths: list[pathlib.Path]):
+    """PNG files (the eval pictures) as images `eval/picture_<i>`."""
+    if self.tb is None:
+      return
+    # The PNG bytes as they are (tensorboardX's add_image would re-encode them with Pillow).
+    from tensorboardX.proto.summary_pb2 import Summary  # pylint: disable=g-import-not-at-top
+    values = []
+    for i, path in enumerate(paths):
+      png = pathlib.Path(path).read_bytes()
+      h, w, c = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR).shape
+      values.append(Summary.Value(tag=f"eval/picture_{i}", image=Summary.Image(
+          height=h, width=w, colorspace=c, encoded_image_string=png)))
+    self.tb.file_writer.add_summary(Summary(value=values), int(step))
 
   def close(self):
     if self.tb is not None:
       self.tb.close()
+      self.tb = None
 
 
 def _write_pictures(workdir: pathlib.Path, step: int, arrays: Mapping[str, np.ndarray],
@@ -97,11 +226,143 @@ def _write_pictures(workdir: pathlib.Path, step: int, arrays: Mapping[str, np.nd
   return paths
 
 
+class StepProfiler:
+  """A `jax.profiler` trace of training steps [start, start + count) into `log_dir`.
+
+  Steps are numbered as the log numbers them (the first is 1). Every step runs inside
+  `StepTraceAnnotation("train", step_num=step)` (cheap when no trace is running), which the
+  profile viewers use to split the trace into steps. `active=False` (processes other than 0)
+  or count 0: annotations only. A run that resumes inside the window traces its remainder.
+
+    profiler = StepProfiler(workdir / "profile", 10, 5)
+    with profiler.step(step):
+      outputs = train_step(...)
+    profiler.step_done(step, outputs)   # stops after the window's last step has finished
+    ...
+    profiler.stop()                     # at exit (a no-op unless a trace is still running)
+  """
+
+  def __init__(self, log_dir: str | pathlib.Path, start: int, count: int, *,
+               active: bool = True):
+    self.log_dir = pathlib.Path(log_dir)
+    self.start, self.end = int(start), int(start) + int(count)
+    self.enabled = bool(active) and count > 0
+    self.tracing = False
+    self.traced: list[int] = []
+
+  def step(self, step: int):
+    """The context of running step `step` (starts the trace at the window's first step)."""
+    if self.enabled and not self.tracing and self.start <= step < self.end:
+      self.log_dir.mkdir(parents=True, exist_ok=True)
+      jax.profiler.start_trace(str(self.log_dir))
+      self.tracing = True
+    if self.tracing:
+      self.traced.append(int(step))
+    return jax.profiler.StepTraceAnnotation("train", step_num=int(step))
+
+  def step_done(self, step: int, outputs: Any = None):
+    """After step `step` is dispatched: ends the trace once the window's last step is done."""
+    if self.tracing and step >= self.end - 1:
+      self.stop(outputs)
+
+  def stop(self, outputs: Any = None):
+    """Waits for `outputs` (the device work to include) and writes the trace, if running."""
+    if not self.tracing:
+      return
+    try:
+      if outputs is not None:
+        jax.block_until_ready(outputs)
+    finally:
+      jax.profiler.stop_trace()
+      self.tracing = False
+      self.enabled = False     # one trace per run
+    _log.info("profile of steps %d-%d written to %s", self.traced[0], self.traced[-1],
+              self.log_dir)
+
+
+# ------------------------------------------------------------------------------------------
+# Input one step ahead, preemption
+# ------------------------------------------------------------------------------------------
+
+
+def _next_batch(train_it: Any, mesh: jax.sharding.Mesh
+                ) -> tuple[dict[str, jax.Array], ckpt_lib.IteratorState]:
+  """The next batch placed on the devices, and the iterator's state just after drawing it
+  (what a checkpoint of the step that consumes this batch must hold)."""
+  arrays, _ = data_lib.split_batch(next(train_it))
+  after = ckpt_lib.IteratorState(train_it)
+  return sharding_lib.shard_batch(arrays, mesh), after
+
+
+def _jax_preemption_service() -> bool:
+  """Whether JAX's preemption sync manager runs (jax.distributed initialised with
+  `jax_enable_preemption_service`): it then owns SIGTERM."""
+  return bool(jax.distributed.is_initialized() and jax.config.jax_enable_preemption_service)
+
+
+class _Preemption:
+  """When to stop for a preemption notice (the module docstring: Preemption).
+
+    with _Preemption(checkpointer) as preemption:
+      ... preemption.reached(step, sync=...) after every step ...
+  """
+
+  def __init__(self, checkpointer: ckpt_lib.Checkpointer):
+    self._checkpointer = checkpointer
+    self.jax_service = _jax_preemption_service()
+    self.multi_process = jax.process_count() > 1
+    self.notified = False
+    self._previous = None
+    self._installed = False
+
+  def _on_sigterm(self, signum, frame):
+    del signum, frame
+    self.notified = True      # acted on after the current step; nothing else is safe here
+
+  def __enter__(self) -> "_Preemption":
+    if self.jax_service:
+      return self              # a Python handler would replace JAX's and break the agreement
+    if threading.current_thread() is not threading.main_thread():
+      _log.warning("train_and_evaluate runs outside the main thread: SIGTERM is not caught "
+                   "(the process ends without a final checkpoint)")
+      return self
+    self._previous = signal.signal(signal.SIGTERM, self._on_sigterm)
+    self._installed = True
+    return self
+
+  def __exit__(self, *exc):
+    if self._installed:
+      # None: the previous handler was not set from Python; the default is the closest.
+      signal.signal(signal.SIGTERM,
+                    signal.SIG_DFL if self._previous is None else self._previous)
+      self._installed = False
+    return False
+
+  def reached(self, step: int, *, sync: bool) -> bool:
+    """Whether to checkpoint and stop after step `step` (every process gets the same answer).
+
+    Call after every step with the same `sync` on every process (`sync`: a step at which
+    processes may exchange their flags when JAX's preemption service is off).
+    """
+    if self.jax_service:
+      return self._checkpointer.reached_preemption(step)
+    if not self.multi_process:
+      return self.notified
+    if not sync:
+      return False
+    from jax.experimental import multihost_utils  # pylint: disable=g-import-not-at-top
+    flags = multihost_utils.process_allgather(np.int32(self.notified))
+    return bool(np.any(np.asarray(flags)))
+
+
 def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib.Path
                        ) -> state_lib.TrainState:
   """Trains (resuming from the workdir if it holds a checkpoint) and evaluates periodically."""
   tcfg = config.train
   workdir = pathlib.Path(workdir).absolute()
+  # The train.* values the loop interprets: a mistake is reported before anything is written.
+  resolve_tensorboard(tcfg.get("tensorboard", "auto"))
+  profile_steps = resolve_profile_steps(tcfg.get("profile_steps", (0, 0)))
 
   # ------------------------------------------------------------------------------ logging
   workdir.mkdir(parents=True, exist_ok=True)
@@ -116,6 +377,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
       str(config.get("distributed", "auto")),
       config.get("distributed_timeout_s", sharding_lib.DEFAULT_DISTRIBUTED_TIMEOUT_S))
   _log.info("%s", sharding_lib.describe_layout())
+  log_every = max(int(tcfg.log_every), 1)
+  check_every = resolve_check_finite_every(tcfg.get("check_finite_every", 0), log_every,
+                                           jax.default_backend())
 
   # -------------------------------------------------------------------------------- mesh
   # Mesh vs devices and global batch vs (processes, batch axes) first: a layout mistake is
@@ -166,7 +430,10 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
   else:
     state = training.init_state()
     if source.kind == "init_from":
-      params, report = ckpt_lib.load_params(state.params, source.directory,
+      from drivemvs_jax.convert import export as export_lib  # pylint: disable=g-import-not-at-top
+      # An exported weights folder (convert --kind export) is read through its safetensors.
+      init_path = export_lib.init_weights_path(source.directory)
+      params, report = ckpt_lib.load_params(state.params, init_path,
                                              tuple(config.get("init_dont_load", ())),
                                              model_config=config.model)
       state = state.replace(params=params)
@@ -176,7 +443,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
           _log.info("init_from %s: %s", what, p)
       if state.batch_stats:  # the matching encoder's BatchNorm statistics, when the file has them
         stats, stats_report = ckpt_lib.load_params(
-            state.batch_stats, source.directory, tuple(config.get("init_dont_load", ())),
+            state.batch_stats, init_path, tuple(config.get("init_dont_load", ())),
             collection="batch_stats")
         state = state.replace(batch_stats=stats)
         _log.info("init_from %s batch_stats: %s", source.directory, stats_report.summary())
@@ -189,7 +456,7 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
                       in_shardings=(training.variable_shardings(),
                                     sharding_lib.batch_sharding(mesh)),
                       out_shardings=sharding_lib.replicated(mesh))
-  writer = _MetricWriter(workdir, bool(tcfg.get("tensorboard", False)))
+  writer = _MetricWriter(workdir, tcfg.get("tensorboard", "auto"), config)
 
   # ------------------------------------------------------------------------------ evals
   def run_eval(step: int) -> dict[str, float]:
@@ -214,7 +481,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
       if i == 0 and process_index == 0 and int(tcfg.get("num_pictures", 0)) > 0:
         # The prediction is replicated; process 0 pairs it with its own (first) clips.
         pred = np.asarray(jax.device_get(out["depth"]))[:local_b]
-        _write_pictures(workdir, step, arrays, pred, int(tcfg.num_pictures))
+        writer.images(step, _write_pictures(workdir, step, arrays, pred,
+                                            int(tcfg.num_pictures)))
     if hasattr(eval_it, "close"):
       eval_it.close()
     if count == 0:
@@ -228,41 +496,62 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
 
   # ------------------------------------------------------------------------------- loop
   step = int(jax.device_get(state.step))
-  log_every = max(int(tcfg.log_every), 1)
   eval_every = int(tcfg.eval_every)
-  check_every = max(int(tcfg.get("check_finite_every", 1)), 1)
+  checkpoint_every = int(tcfg.checkpoint_every)
+  profiler = StepProfiler(workdir / PROFILE_SUBDIR, *profile_steps, active=process_index == 0)
   first_step, t_start = step, None
-  _log.info("training steps %d -> %d", step, num_steps)
-  while step < num_steps:
-    arrays, _ = data_lib.split_batch(next(train_it))
-    state, metrics = train_step(state, sharding_lib.shard_batch(arrays, mesh))
-    step += 1
-    is_last = step == num_steps
-    if step % check_every == 0 or is_last or step % log_every == 0:
-      host = jax.device_get(metrics)
-      if host["finite"] < 1:
-        bad = step_lib.nonfinite_terms({k: v for k, v in host.items() if k != "finite"})
-        ckpt.wait()
-        last = ckpt.latest_step()
-        ckpt.close()
-        raise NonFiniteError(f"step {step}: non-finite {', '.join(bad) or 'values'} "
-                             f"(loss={host['loss']}); stopping (last checkpoint: {last})")
-      if step % log_every == 0 or is_last or step == first_step + 1:
-        if t_start is None:
-          t_start, steps_timed = time.time(), 0
-          rate_txt = "compiling"
-        else:
-          steps_timed = step - first_step - 1
-          rate = steps_timed / max(time.time() - t_start, 1e-9)
-          eta = (num_steps - step) / max(rate, 1e-9)
-          rate_txt = f"{rate:.2f} steps/s, ETA {eta / 60:.1f} min"
-        writer.write(step, {k: v for k, v in host.items() if k != "finite"})
-        _log.info("step %d/%d loss %.4f |g| %.3g (%s)", step, num_steps, host["loss"],
-                  host["l2_grads"], rate_txt)
-    if step % int(tcfg.checkpoint_every) == 0 or is_last:
-      ckpt.save(step, state, train_it, config, force=True)
-    if eval_every > 0 and (step % eval_every == 0 or is_last):
-      run_eval(step)
+  _log.info("training steps %d -> %d (finite check every %d)", step, num_steps, check_every)
+  with _Preemption(ckpt) as preemption:
+    try:
+      upcoming = _next_batch(train_it, mesh) if step < num_steps else None
+      while step < num_steps:
+        batch, data_state = upcoming
+        with profiler.step(step + 1):
+          state, metrics = train_step(state, batch)
+          if step + 1 < num_steps:
+            # Drawn and copied while the step runs: off the critical path.
+            upcoming = _next_batch(train_it, mesh)
+        step += 1
+        is_last = step == num_steps
+        is_log = step % log_every == 0 or is_last or step == first_step + 1
+        is_check = is_log or step % check_every == 0
+        preempted = not is_last and preemption.reached(step, sync=is_check)
+        profiler.step_done(step, metrics)
+        if is_check or preempted:
+          host = jax.device_get(metrics)
+          if host["finite"] < 1:
+            bad = step_lib.nonfinite_terms({k: v for k, v in host.items() if k != "finite"})
+            ckpt.wait()
+            last = ckpt.latest_step()
+            ckpt.close()
+            writer.close()
+            raise NonFiniteError(f"step {step}: non-finite {', '.join(bad) or 'values'} "
+                                 f"(loss={host['loss']}); stopping (last checkpoint: {last})")
+          if is_log:
+            if t_start is None:
+              t_start, steps_timed = time.time(), 0
+              rate_txt = "compiling"
+            else:
+              steps_timed = step - first_step - 1
+              rate = steps_timed / max(time.time() - t_start, 1e-9)
+              eta = (num_steps - step) / max(rate, 1e-9)
+              rate_txt = f"{rate:.2f} steps/s, ETA {eta / 60:.1f} min"
+            writer.write(step, {k: v for k, v in host.items() if k != "finite"})
+            _log.info("step %d/%d loss %.4f |g| %.3g (%s)", step, num_steps, host["loss"],
+                      host["l2_grads"], rate_txt)
+        if step % checkpoint_every == 0 or is_last or preempted:
+          # The iterator has drawn the next batch already: save the state after this step's.
+          ckpt.save(step, state, data_state, config, force=True)
+        if preempted:
+          ckpt.wait()
+          _log.info("preempted: stopped after step %d/%d, checkpoint %s committed; run again "
+                    "with the same workdir to resume", step, num_steps,
+                    ckpt.directory / str(step))
+          break
+        if eval_every > 0 and (step % eval_every == 0 or is_last):
+          run_eval(step)
+    finally:
+      profiler.stop()
   ckpt.close()
   writer.close()
   return state

@@ -174,6 +174,91 @@ def test_exact_resume_after_sigkill(run_a, tmp_path, cache_dir):
     np.testing.assert_array_equal(pk[key], pa[key], err_msg=key)
 
 
+def _committed_steps(work):
+  ckpt_dir = pathlib.Path(work) / "checkpoints"
+  return sorted(int(p.name) for p in ckpt_dir.iterdir() if p.name.isdigit()) \
+      if ckpt_dir.is_dir() else []
+
+
+def test_sigterm_checkpoints_the_step_and_resumes_exactly(run_a, tmp_path, cache_dir):
+  """SIGTERM a moment after a random step k is logged: the run exits 0 having committed a
+  checkpoint at the step it stopped at (k or the next; odd steps are no periodic save) and
+  no eval; the second invocation resumes there (profiling steps 9-10 on the way). Losses of
+  every step, the data iterator states both runs saved and the final parameters equal run
+  A's bits (the loop prefetches one batch: the saved state must be of the consumed one)."""
+  work_a, _ = run_a
+  work = tmp_path / "terminated"
+  rng = _seeded_random("test_sigterm_checkpoints_the_step_and_resumes_exactly")
+  k, delay = rng.randint(3, STEPS - 3), rng.uniform(0.0, 0.3)
+  proc = multihost.popen(["loop", CONFIG, str(work),
+                          json.dumps({"train.compilation_cache_dir": cache_dir})],
+                         multihost.worker_env(devices=1))
+  seen = []
+  for line in proc.stdout:
+    seen.append(line)
+    m = re.search(r"step (\d+)/%d" % STEPS, line)
+    if m and int(m.group(1)) >= k:
+      break
+  time.sleep(delay)
+  proc.send_signal(signal.SIGTERM)
+  rest, _ = proc.communicate(timeout=600)
+  log = "".join(seen) + rest
+  assert proc.returncode == 0, (k, delay, log[-3000:])
+  stopped = re.search(r"preempted: stopped after step (\d+)/%d, checkpoint (\S+) committed"
+                      % STEPS, log)
+  assert stopped, (k, delay, log[-3000:])
+  stop = int(stopped.group(1))
+  assert k <= stop < STEPS, (k, delay, stop)
+  assert pathlib.Path(stopped.group(2)) == work / "checkpoints" / str(stop)
+  assert _committed_steps(work)[-1] == stop, (k, delay, _committed_steps(work))
+  assert not list((work / "checkpoints").glob("*tmp*"))
+  train_t, evals_t = _metrics(work)
+  assert sorted(train_t) == list(range(1, stop + 1)) and not evals_t, (k, delay)
+
+  logs = _run_subprocess(work, {"train.compilation_cache_dir": cache_dir,
+                                "train.profile_steps": [STEPS - 1, 2]})
+  assert f"resumed from {work / 'checkpoints'} step {stop} (workdir)" in logs[0]
+  train_k, _ = _metrics(work)
+  train_a, _ = _metrics(work_a)
+  assert sorted(train_k) == sorted(train_a)
+  for s in train_a:
+    assert train_k[s]["loss"] == train_a[s]["loss"], (s, k, delay, stop)
+  both = sorted(set(_committed_steps(work)) & set(_committed_steps(work_a)))
+  assert STEPS in both
+  for s in both:
+    data = pathlib.Path("checkpoints", str(s), "data", "process_0-of-1.json")
+    assert (work / data).read_text() == (work_a / data).read_text(), (s, k, delay, stop)
+  pa, pk = _final_params(work_a, STEPS), _final_params(work, STEPS)
+  assert sorted(pa) == sorted(pk) and len(pa) > 100
+  for key in pa:
+    np.testing.assert_array_equal(pk[key], pa[key], err_msg=key)
+  traces = list((work / "profile" / "plugins" / "profile").glob("*/*.xplane.pb"))
+  assert len(traces) == 1 and traces[0].stat().st_size > 0, traces
+  assert "profile of steps 9-10 written to" in logs[0]
+
+
+def test_tensorboard_events_of_a_run(run_a):
+  """tensorboard='auto' with tensorboardX installed: the train scalars, the three groups'
+  learning rates, the eval metrics and picture and the config, as in metrics.jsonl."""
+  pytest.importorskip("tensorboardX")
+  from test_loop_helpers import tensorboard_events  # pylint: disable=g-import-not-at-top
+  work, _ = run_a
+  events = tensorboard_events(work / "tensorboard")
+  scalars = {(tag, step): v for tag, step, kind, v in events if kind == "scalar"}
+  train, evals = _metrics(work)
+  for step, row in train.items():
+    for key in ("loss", "l2_grads"):
+      assert scalars[(f"train/{key}", step)] == pytest.approx(row[key], rel=1e-6)
+    for group in ("matching", "tcc", "mono"):
+      assert scalars[(f"lr/{group}", step)] == pytest.approx(row[f"lr/{group}"], rel=1e-6)
+  assert scalars[("eval/abs_rel", STEPS)] == pytest.approx(evals[0]["eval/abs_rel"], rel=1e-6)
+  png = (work / "pictures" / f"step_{STEPS:06d}_0.png").read_bytes()
+  assert [(tag, step, v[3]) for tag, step, kind, v in events if kind == "image"] == [
+      ("eval/picture_0", STEPS, png)]
+  texts = [v for tag, _, kind, v in events if kind == "text"]
+  assert len(texts) == 1 and '"num_steps": 10' in texts[0]
+
+
 @pytest.fixture(scope="module")
 def run_b(tmp_path_factory):
   """In-process, the conftest's 8 host devices: data=4, fsdp=2."""
