@@ -15,6 +15,10 @@ Layout of one clip directory::
                           0 = no return; the prompts come from it instead of lidar/ (which may
                           still be there, e.g. for gt='lidar'); beam downsampling needs lidar/
   CLIP/sky/000000.png     optional 8-bit mask (nonzero = sky)
+  CLIP/distortion.txt     optional lens distortion of images/: k1 k2 p1 p2 k3 (OpenCV's model),
+                          one line or one per frame; every image, depth, sky and prompt file is
+                          then undistorted on read into the pinhole camera with the same K
+                          (geometry/distortion.py), so LiDAR projects with K alone
   CLIP/conditions.json    optional tags: {"frames": [tag per frame]} (a bare list or a single
                           string for the whole clip are accepted too)
 
@@ -47,6 +51,7 @@ import numpy as np
 
 from drivemvs_jax.data.sources.base import DataError
 from drivemvs_jax.geometry import cameras
+from drivemvs_jax.geometry import distortion as distortion_lib
 
 CLIP_FORMAT = "drivemvs-clip/1"
 IMAGE_EXTENSIONS = (".png", ".jpg", ".jpeg")
@@ -271,6 +276,7 @@ class ClipSequence:
     K: [F,3,3] float64 intrinsics per frame.
     cam_T_world: [F,4,4] float64 extrinsics per frame (inverse of the stored world_T_cam).
     cam_T_lidar: [4,4] float64 or None.
+    distortion: [F,5] float64 OpenCV coefficients of images/ (undistorted on read), or None.
     conditions: per-frame condition tags or None.
     metadata: the whole clip.json dict.
   """
@@ -288,6 +294,7 @@ class ClipSequence:
   lidar_files: list[pathlib.Path] | None
   sky_files: list[pathlib.Path] | None
   prompt_files: list[pathlib.Path] | None = None
+  distortion: np.ndarray | None = None   # [F,5] k1 k2 p1 p2 k3, or None (pinhole images)
 
   def __len__(self) -> int:
     return len(self.image_files)
@@ -325,6 +332,8 @@ class ClipSequence:
     if img.shape[:2] != self.image_hw:
       raise ClipFormatError(f"{self.image_files[i]}: image size {img.shape[:2]} differs from "
                             f"clip.json image_size {list(self.image_hw)}.")
+    if self.distortion is not None:
+      img = distortion_lib.undistort_image(img, self.K[i], self.distortion[i])
     return img
 
   def depth(self, i: int) -> np.ndarray:
@@ -332,14 +341,20 @@ class ClipSequence:
     i = self._check_index(i)
     if self.depth_files is None:
       raise KeyError(f"{self.root}: clip has no depth/.")
-    return read_depth_png(self.depth_files[i], self.depth_scale, self.image_hw, "depth")
+    depth = read_depth_png(self.depth_files[i], self.depth_scale, self.image_hw, "depth")
+    if self.distortion is not None:
+      depth = distortion_lib.undistort_labels(depth, self.K[i], self.distortion[i])
+    return depth
 
   def prompt(self, i: int) -> np.ndarray:
     """Sparse prompt depth float32 [H,W] metres (0 = no return) of frame i, from prompt/."""
     i = self._check_index(i)
     if self.prompt_files is None:
       raise KeyError(f"{self.root}: clip has no prompt/.")
-    return read_depth_png(self.prompt_files[i], self.depth_scale, self.image_hw, "prompt")
+    prompt = read_depth_png(self.prompt_files[i], self.depth_scale, self.image_hw, "prompt")
+    if self.distortion is not None:
+      prompt = distortion_lib.undistort_sparse_depth(prompt, self.K[i], self.distortion[i])
+    return prompt
 
   def sky(self, i: int) -> np.ndarray:
     """Sky mask bool [H,W] of frame i."""
@@ -352,6 +367,8 @@ class ClipSequence:
     if raw.shape != self.image_hw:
       raise ClipFormatError(f"{path}: sky mask size {raw.shape} differs from image_size "
                             f"{list(self.image_hw)}.")
+    if self.distortion is not None:
+      return distortion_lib.undistort_labels(raw > 127, self.K[i], self.distortion[i])
     return raw > 127
 
   def lidar(self, i: int) -> np.ndarray:
@@ -443,6 +460,26 @@ def _load_conditions(root: pathlib.Path, num_frames: int) -> list[str] | None:
   return list(data)
 
 
+def _load_distortion(path: pathlib.Path, num_frames: int) -> np.ndarray | None:
+  """[F,5] coefficients of distortion.txt, or None when the file is absent or all zeros.
+
+  Only OpenCV's 5-coefficient model is read; any other line length (a fisheye or rational
+  model) is refused, so a distorted clip never passes silently as a pinhole one."""
+  if not path.exists():
+    return None
+  what = ("k1 k2 p1 p2 k3 (OpenCV's radial-tangential model; other models such as fisheye "
+          "are not supported: undistort the images first)")
+  coefficients = _parse_number_lines(path, distortion_lib.NUM_COEFFICIENTS, what)
+  if coefficients.shape[0] == 1:
+    coefficients = np.repeat(coefficients, num_frames, axis=0)
+  elif coefficients.shape[0] != num_frames:
+    raise ClipFormatError(f"{path}: expected 1 or {num_frames} lines (frames in clip.json), "
+                          f"found {coefficients.shape[0]}.")
+  if not np.any(coefficients):
+    return None
+  return coefficients
+
+
 def read_clip(clip_dir: str | os.PathLike, check_files: bool = False) -> ClipSequence:
   """Opens and validates a clip folder; frames decode lazily via `ClipSequence.frame(i)`.
 
@@ -510,6 +547,7 @@ def read_clip(clip_dir: str | os.PathLike, check_files: bool = False) -> ClipSeq
   prompt_files = None
   if (root / "prompt").is_dir():
     prompt_files = _check_frame_files(root / "prompt", (".png",), num_frames, "prompt")
+  distortion = _load_distortion(root / "distortion.txt", num_frames)
 
   seq = ClipSequence(
       root=root, image_hw=image_hw, fps=float(meta.get("fps", 10.0)),
@@ -517,7 +555,7 @@ def read_clip(clip_dir: str | os.PathLike, check_files: bool = False) -> ClipSeq
       cam_T_world=cam_T_world, cam_T_lidar=cam_T_lidar,
       conditions=_load_conditions(root, num_frames), metadata=meta, image_files=image_files,
       depth_files=depth_files, lidar_files=lidar_files, sky_files=sky_files,
-      prompt_files=prompt_files)
+      prompt_files=prompt_files, distortion=distortion)
   # Always decode the first image: a wrong image_size is the most common authoring mistake.
   seq.image(0)
   if check_files:
@@ -755,6 +793,8 @@ def summary_line(seq: ClipSequence) -> str:
   parts = [name for name, present in (("lidar", seq.has_lidar),
                                       ("prompt images", seq.has_prompt),
                                       ("depth", seq.has_depth), ("sky", seq.has_sky),
+                                      ("distortion (undistorted on read)",
+                                       seq.distortion is not None),
                                       ("conditions", seq.conditions is not None)) if present]
   return (f"{seq.root}: ok: {len(seq)} frames, {seq.image_hw[0]}x{seq.image_hw[1]}, "
           f"{seq.fps:g} fps, {', '.join(parts) or 'images and poses only'}")
