@@ -134,6 +134,10 @@ def base_config(*, variant: str, image_hw: tuple[int, int], frames: int, sources
   # NaN/Inf guard period (steps); 0 = every step on CPU, every log_every steps on GPU/TPU
   # (each check waits for the device to finish the step).
   config.train.check_finite_every = 0
+  # Micro-batches per update (train/step.py): batch_size examples in grad_accum_steps
+  # sequential micro-batches, one optimiser step (1 = off). Not optim.grad_accum_steps, which
+  # is optax.MultiSteps (one update every k loop steps, MVSAnywhere's convention).
+  config.train.grad_accum_steps = 1
   config.train.async_checkpoints = True
   config.train.eval_seed = 0
 

@@ -102,7 +102,8 @@ def build_training(config: ml_collections.ConfigDict, batch_shapes: Mapping[str,
       abstract, mesh, rules, param_names=names,
       fsdp_min_size=int(config.train.get("fsdp_min_size", sharding_lib.DEFAULT_FSDP_MIN_SIZE)))
   train_step = sharding_lib.jit_train_step(
-      step_lib.make_train_step(step_lib.model_loss_fn(model, config.loss), tx, lr_fns),
+      step_lib.make_train_step(step_lib.model_loss_fn(model, config.loss), tx, lr_fns,
+                               micro_batches=int(config.train.get("grad_accum_steps", 1))),
       shardings, mesh)
   return Training(model=model, mesh=mesh, tx=tx, lr_fns=lr_fns, abstract=abstract,
                   shardings=shardings, train_step=train_step, model_init=model_init,

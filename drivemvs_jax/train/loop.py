@@ -385,7 +385,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib
   # Mesh vs devices and global batch vs (processes, batch axes) first: a layout mistake is
   # reported in seconds, not after the data pipeline and the model's init.
   sharding_lib.check_layout(config.mesh, tcfg.batch_size, num_devices=jax.device_count(),
-                            process_count=process_count)
+                            process_count=process_count,
+                            grad_accum_steps=tcfg.get("grad_accum_steps", 1))
   ckpt_lib.write_config(workdir, config)
   mesh = sharding_lib.make_mesh(config.mesh)
   _log.info("mesh %s, global batch %d (%d per process)", dict(mesh.shape),

@@ -229,13 +229,14 @@ def mesh_shape(mesh_cfg: Mapping[str, int], num_devices: int) -> tuple[int, int,
 
 
 def check_layout(mesh_cfg: Mapping[str, int], batch_size: Any, *, num_devices: int,
-                 process_count: int) -> tuple[int, int, int]:
+                 process_count: int, grad_accum_steps: Any = 1) -> tuple[int, int, int]:
   """The mesh sizes, after checking that mesh and global batch fit the devices and processes.
 
   The loop calls this first, before data and model exist. Rules: data * fsdp * tensor =
   devices (`mesh_shape`); the global batch divides over the batch axes data * fsdp (one slice
   per device group); data * fsdp is a multiple of the process count, since every process reads
-  its own slice of the batch (so the global batch divides over the processes too).
+  its own slice of the batch (so the global batch divides over the processes too); with
+  gradient accumulation each of the `grad_accum_steps` micro-batches divides over data * fsdp.
 
   Returns:
     (data, fsdp, tensor).
@@ -255,6 +256,15 @@ def check_layout(mesh_cfg: Mapping[str, int], batch_size: Any, *, num_devices: i
                       f"batch axes data x fsdp = {data} x {fsdp} = {dp}; use a multiple of "
                       f"{dp} (e.g. {-(-batch_size // dp) * dp}) or change --config.mesh.data / "
                       "--config.mesh.fsdp")
+  if isinstance(grad_accum_steps, bool) or not isinstance(grad_accum_steps, (int, np.integer)) or (
+      grad_accum_steps < 1):
+    raise LayoutError(f"--config.train.grad_accum_steps={grad_accum_steps!r}: expected a "
+                      "positive int (micro-batches per update; 1 = off)")
+  if batch_size % (dp * grad_accum_steps):
+    raise LayoutError(f"--config.train.batch_size={batch_size} does not split into "
+                      f"--config.train.grad_accum_steps={grad_accum_steps} micro-batches that "
+                      f"each divide over data x fsdp = {dp}; use a multiple of "
+                      f"{dp * grad_accum_steps}")
   if dp % process_count:
     raise LayoutError(f"--config.mesh.data x --config.mesh.fsdp = {data} x {fsdp} = {dp} is no "
                       f"multiple of the {process_count} processes: each process reads its own "
@@ -269,6 +279,22 @@ def make_mesh(mesh_cfg: Mapping[str, int], devices: Sequence[Any] | None = None)
   shape = mesh_shape(mesh_cfg, len(devices))
   return jax.make_mesh(shape, MESH_AXES, axis_types=(AxisType.Auto,) * len(MESH_AXES),
                        devices=devices)
+
+
+def local_data_mesh(num_devices: int) -> Mesh:
+  """The ('data', 'fsdp', 'tensor') mesh of this process's first `num_devices` local devices,
+  all on 'data' (num_devices x 1 x 1): data-parallel inference (evaluation, prediction).
+
+  Built from the devices in their local order rather than with `jax.make_mesh`, whose
+  topology-aware ordering refuses some subsets of a TPU slice (3 of 4 chips); a batch split
+  into independent rows needs no collectives to order.
+  """
+  local = jax.local_devices()
+  if isinstance(num_devices, bool) or not 1 <= int(num_devices) <= len(local):
+    raise LayoutError(f"local_data_mesh: num_devices={num_devices!r}; expected 1..{len(local)} "
+                      "(the local devices)")
+  devices = np.asarray(local[:int(num_devices)], dtype=object).reshape(int(num_devices), 1, 1)
+  return Mesh(devices, MESH_AXES, axis_types=(AxisType.Auto,) * len(MESH_AXES))
 
 
 # ------------------------------------------------------------------------------------------

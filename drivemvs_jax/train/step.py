@@ -5,6 +5,18 @@
 
 `make_train_step` binds the dependencies and derives the step's key as
 `fold_in(state.rng, state.step)`, giving `step_fn(state, batch)` for `sharding.jit_train_step`.
+
+Gradient accumulation (`micro_batches` = k, `train.grad_accum_steps`): the step's batch [B,...]
+is split into k micro-batches of B/k examples, run one after the other (`lax.scan`, so only one
+micro-batch's activations are alive at a time), and the update is made once from the mean of
+their gradients: for a loss that is a mean over examples this is the gradient of the whole
+batch, so k micro-batches of B/k equal one batch of B (the optimiser step, learning rates and
+step counter are those of one step). Micro-batch m holds examples m, m + k, m + 2k, ... so that
+every device keeps its own examples (the batch is sharded in contiguous blocks along B).
+Differences from one big batch, by construction: BatchNorm statistics are computed per
+micro-batch and updated k times; losses whose normaliser spans the batch (a mean over all valid
+pixels of the batch) become means of per-micro-batch means; the dropout key of micro-batch m is
+`fold_in(key, m)`. The loss terms reported are the micro-batches' means.
 Metrics: every loss term, `l2_grads` (global gradient norm before clipping), `l2_params`,
 `l2_updates`, `lr/<group>` for every parameter group, and `finite` (1 when the loss and every
 term and the gradient norm are finite; the loop stops on 0 and names the offending terms).
@@ -46,13 +58,56 @@ def model_loss_fn(model, loss_cfg) -> LossFn:
   return loss_fn
 
 
+def split_micro_batches(batch: Mapping[str, jax.Array], k: int) -> dict[str, jax.Array]:
+  """[B,...] -> [k, B/k, ...] with micro-batch m = examples m, m + k, ... (device-local for a
+  batch sharded in contiguous blocks whose size k divides)."""
+  def split(x):
+    b = x.shape[0]
+    if b % k:
+      raise ValueError(f"train.grad_accum_steps={k} does not divide the batch of {b}")
+    return jnp.swapaxes(x.reshape(b // k, k, *x.shape[1:]), 0, 1)
+  return {name: split(jnp.asarray(x)) for name, x in batch.items()}
+
+
+def accumulated_gradients(loss_fn: LossFn, params: PyTree, batch_stats: PyTree,
+                          batch: Mapping[str, jax.Array], rng: jax.Array, micro_batches: int):
+  """`(loss, (terms, new_batch_stats)), grads` of `loss_fn` averaged over `micro_batches`
+  micro-batches of `batch` (1: one call, exactly `jax.value_and_grad(loss_fn)`)."""
+  grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
+  if micro_batches == 1:
+    return grad_fn(params, batch_stats, batch, rng)
+  micro = split_micro_batches(batch, micro_batches)
+
+  def body(carry, inputs):
+    stats, grad_sum, loss_sum, terms_sum = carry
+    index, micro_batch = inputs
+    (loss, (terms, stats)), grads = grad_fn(params, stats, micro_batch,
+                                            jax.random.fold_in(rng, index))
+    grad_sum = jax.tree.map(jnp.add, grad_sum, grads)
+    terms_sum = jax.tree.map(jnp.add, terms_sum, terms)
+    return (stats, grad_sum, loss_sum + jnp.asarray(loss, jnp.float32), terms_sum), None
+
+  # The carry's shapes: one micro-batch's terms, traced without running it.
+  first = jax.tree.map(lambda x: x[0], micro)
+  (_, (terms0, _)), _ = jax.eval_shape(grad_fn, params, batch_stats, first, rng)
+  zeros = lambda tree: jax.tree.map(lambda x: jnp.zeros(x.shape, x.dtype), tree)
+  init = (batch_stats, zeros(params), jnp.zeros((), jnp.float32), zeros(terms0))
+  (stats, grad_sum, loss_sum, terms_sum), _ = jax.lax.scan(
+      body, init, (jnp.arange(micro_batches), micro))
+  scale = 1.0 / micro_batches
+  grads = jax.tree.map(lambda g: g * scale, grad_sum)
+  terms = jax.tree.map(lambda t: t * scale, terms_sum)
+  return (loss_sum * scale, (terms, stats)), grads
+
+
 def train_step(state: TrainState, batch: Mapping[str, jax.Array], rng: jax.Array, *,
                loss_fn: LossFn, tx: optax.GradientTransformation,
-               lr_fns: Mapping[str, Callable[[Any], Any]]
+               lr_fns: Mapping[str, Callable[[Any], Any]], micro_batches: int = 1
                ) -> tuple[TrainState, dict[str, jax.Array]]:
-  """One optimiser update; pure (jit it with `sharding.jit_train_step`)."""
-  grad_fn = jax.value_and_grad(loss_fn, has_aux=True)
-  (loss, (terms, new_stats)), grads = grad_fn(state.params, state.batch_stats, batch, rng)
+  """One optimiser update from `micro_batches` accumulated micro-batches of `batch`; pure
+  (jit it with `sharding.jit_train_step`)."""
+  (loss, (terms, new_stats)), grads = accumulated_gradients(
+      loss_fn, state.params, state.batch_stats, batch, rng, int(micro_batches))
   updates, opt_state = tx.update(grads, state.opt_state, state.params)
   params = optax.apply_updates(state.params, updates)
   metrics = {k: jnp.asarray(v, jnp.float32) for k, v in terms.items()}
@@ -72,9 +127,11 @@ def train_step(state: TrainState, batch: Mapping[str, jax.Array], rng: jax.Array
 
 
 def make_train_step(loss_fn: LossFn, tx: optax.GradientTransformation,
-                    lr_fns: Mapping[str, Callable[[Any], Any]]):
-  """`step_fn(state, batch) -> (state, metrics)` with the key `fold_in(state.rng, step)`."""
-  inner = functools.partial(train_step, loss_fn=loss_fn, tx=tx, lr_fns=lr_fns)
+                    lr_fns: Mapping[str, Callable[[Any], Any]], micro_batches: int = 1):
+  """`step_fn(state, batch) -> (state, metrics)` with the key `fold_in(state.rng, step)`,
+  accumulating `micro_batches` micro-batches per update."""
+  inner = functools.partial(train_step, loss_fn=loss_fn, tx=tx, lr_fns=lr_fns,
+                            micro_batches=micro_batches)
 
   def step_fn(state, batch):
     return inner(state, batch, jax.random.fold_in(state.rng, state.step))

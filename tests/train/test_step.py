@@ -1,5 +1,7 @@
 """The pure train step on the stand-in: metrics, learning rates, NaN guard (train/step.py)."""
 
+import functools
+
 import jax
 import numpy as np
 import pytest
@@ -32,3 +34,58 @@ def test_metrics_and_nan_guard(setup):
   assert m["finite"] == 0.0
   names = step_lib.nonfinite_terms({k: v for k, v in m.items() if k != "finite"})
   assert "loss" in names and "mse" in names and "lr/tcc" not in names
+
+
+def _regression_loss(params, batch_stats, batch, rng):
+  """A per-example mean loss (no BatchNorm, no dropout): the gradient of a batch is the mean
+  of its examples' gradients, so accumulation must reproduce it exactly."""
+  del rng
+  hidden = jax.numpy.tanh(batch["x"] @ params["w1"] + params["b1"])
+  pred = hidden @ params["w2"]
+  per_example = ((pred[..., 0] - batch["y"]) ** 2).mean(-1)
+  loss = per_example.mean()
+  return loss, ({"mse": loss, "mean_pred": pred.mean()}, batch_stats)
+
+
+@pytest.mark.parametrize("micro_batches", [2, 4])
+def test_accumulated_micro_batches_equal_one_batch(micro_batches):
+  import optax  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.train.state import TrainState  # pylint: disable=g-import-not-at-top
+  seed = 31 + micro_batches
+  rng = np.random.default_rng(seed)
+  params = {"w1": rng.normal(size=(5, 16)).astype(np.float32) * 0.5,
+            "b1": np.zeros(16, np.float32), "w2": rng.normal(size=(16, 1)).astype(np.float32)}
+  batch = {"x": rng.normal(size=(16, 7, 5)).astype(np.float32),
+           "y": rng.normal(size=(16, 7)).astype(np.float32)}
+  tx = optax.adam(1e-2)
+  state = TrainState(step=np.int32(0), params=params, batch_stats={},
+                     opt_state=tx.init(params), rng=jax.random.key(0))
+  mesh = sharding.make_mesh({"data": 8, "fsdp": 1, "tensor": 1}, devices=jax.devices()[:8])
+  sharded = sharding.shard_batch(batch, mesh)   # contiguous blocks of 2 examples per device
+  lr_fns = {"all": lambda step: 1e-2}
+  outs = {}
+  for k in (1, micro_batches):
+    step = jax.jit(functools.partial(step_lib.train_step, loss_fn=_regression_loss, tx=tx,
+                                     lr_fns=lr_fns, micro_batches=k))
+    outs[k] = jax.device_get(step(state, sharded, jax.random.key(1)))
+  (one, m_one), (acc, m_acc) = outs[1], outs[micro_batches]
+  for key in ("loss", "mse", "l2_grads", "l2_updates"):
+    np.testing.assert_allclose(m_acc[key], m_one[key], rtol=1e-5, err_msg=f"{key} seed {seed}")
+  for name in params:
+    np.testing.assert_allclose(acc.params[name], one.params[name], rtol=1e-5, atol=1e-7,
+                               err_msg=f"{name} seed {seed}")
+  assert int(acc.step) == int(one.step) == 1
+  # Not the mean of the first micro-batch alone: the accumulation uses every example.
+  first = {k: v[::micro_batches] for k, v in batch.items()}
+  assert abs(float(_regression_loss(params, {}, first, None)[0]) - float(m_one["loss"])) > 1e-4
+
+
+def test_micro_batches_must_divide_the_batch():
+  with pytest.raises(sharding.LayoutError, match=r"grad_accum_steps=3 micro-batches"):
+    sharding.check_layout({"data": 2, "fsdp": 1, "tensor": 1}, 8, num_devices=2,
+                          process_count=1, grad_accum_steps=3)
+  with pytest.raises(sharding.LayoutError, match=r"grad_accum_steps=0"):
+    sharding.check_layout({"data": 2, "fsdp": 1, "tensor": 1}, 8, num_devices=2,
+                          process_count=1, grad_accum_steps=0)
+  assert sharding.check_layout({"data": 2, "fsdp": 1, "tensor": 1}, 8, num_devices=2,
+                               process_count=1, grad_accum_steps=4) == (2, 1, 1)
