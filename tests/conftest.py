@@ -50,7 +50,34 @@ def _has_gpu() -> bool:
   return os.path.exists("/dev/nvidia0") and os.environ.get("DRIVEMVS_GPU_TESTS") == "1"
 
 
+# The files that take longest (CI's --durations), longest first. CI runs the suite on 2
+# workers that take whole files (`-n 2 --dist loadfile`, so module fixtures are built once);
+# handing out the long files first keeps one of them from starting last on its own.
+_LONGEST_FIRST = (
+    "tests/train/test_loop.py",
+    "tests/models/test_full_model.py",
+    "tests/models/test_release_full_model.py",
+    "tests/tools/test_parity.py",
+    "tests/train/test_release_end_to_end.py",
+    "tests/models/test_temporal_zero_init.py",
+    "tests/models/test_release_zero_init.py",
+    "tests/eval/test_evaluate.py",
+    "tests/eval/test_predict.py",
+    "tests/test_accelerator_check.py",
+    "tests/train/test_builder.py",
+    "tests/models/test_drivemvs.py",
+    "tests/tools/test_mutations.py",
+    "tests/train/test_sharding.py",
+)
+
+
+def _file_rank(item) -> int:
+  path = item.nodeid.split("::", 1)[0]
+  return _LONGEST_FIRST.index(path) if path in _LONGEST_FIRST else len(_LONGEST_FIRST)
+
+
 def pytest_collection_modifyitems(config, items):
+  items.sort(key=_file_rank)  # stable: the order within a file is kept
   if _has_gpu():
     return
   skip_gpu = pytest.mark.skip(reason="needs a GPU (set DRIVEMVS_GPU_TESTS=1 on a GPU host)")
