@@ -16,6 +16,12 @@ prompts projected from each view's own LiDAR sweep, the depth range from the pro
 `data.depth_range.eval`, the fixed range without prompts), frames in several windows combined
 by `combine` ('mean': geometric mean; 'last': the latest window).
 
+Devices: each forward's windows are split over `devices` local devices (`predict_clip(...,
+devices=N)`; default `config.eval.devices` = 0: every local device, one window each, as
+`batch_size` 1 then becomes the device count), the variables replicated on them, one jitted
+program on all (`data_parallel`, `evaluate.DataParallelStep`); the depth equals the
+one-device depth to float32 rounding. On one device nothing changes.
+
 Any image size is accepted. The network sees the largest centred crop of the model's aspect
 ratio, resized to `data.image_hw`; its depth is resized back (nearest) into that crop box of the
 input size, and outside the box (when the aspect ratios differ) depth is 0 = invalid. The
@@ -38,6 +44,7 @@ naming a missing folder or file.
 from __future__ import annotations
 
 import collections
+import copy
 import dataclasses
 import functools
 import json
@@ -457,14 +464,38 @@ class ArrayFrames:
     return f"frame {i}"
 
 
+def data_parallel(predictor, devices: int | None, batch_size: int) -> tuple[Any, int, int | None]:
+  """`(predictor, windows per call, device count)` of a run on `devices` local devices.
+
+  A `DepthModel` runs each call's windows data parallel (`evaluate.DataParallelStep`) on N
+  local devices: N = `devices`; None: the model's own setting (`config.eval.devices`,
+  default 0); 0 (auto): every local device when `batch_size` is 1, else the most local
+  devices that divide `batch_size`. With N > 1, `batch_size` 1 becomes N: one window per
+  device and forward. Other predictors (numpy baselines) run as they are, device count None.
+  """
+  from drivemvs_jax import evaluate  # pylint: disable=g-import-not-at-top
+  batch_size = int(batch_size)
+  if not isinstance(predictor, DepthModel):
+    return predictor, batch_size, None
+  requested = (predictor.devices if devices is None
+               else evaluate.check_devices(devices, "devices", InputError))
+  n = evaluate.resolve_devices(requested, None if batch_size == 1 else batch_size, "devices",
+                               InputError)
+  if n > 1 and batch_size == 1:
+    batch_size = n
+  return predictor.on_devices(n), batch_size, n
+
+
 def predict_arrays(predictor, frames: FrameSource, config: ml_collections.ConfigDict | None = None,
                    *, stride: int = 0, combine: str = "mean", prompt_mode: str = "both",
                    beams: int = 0, lidar_beams: int = 64, batch_size: int = 1,
-                   return_sky: bool = False, progress: bool = False
+                   devices: int | None = None, return_sky: bool = False, progress: bool = False
                    ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
   """Depth `[T,H,W]` float32 metres of every frame of `frames` (and sky probability `[T,H,W]`
-  with `return_sky`) from any predictor; `DepthModel.predict_clip` documents the options."""
+  with `return_sky`) from any predictor; `DepthModel.predict_clip` documents the options
+  (`devices`: `data_parallel`)."""
   check_options(combine, prompt_mode, stride, batch_size)
+  predictor, batch_size, _ = data_parallel(predictor, devices, batch_size)
   data_cfg = (config.data if config is not None and "data" in config
               else data_config_lib.default_data_config())
   plan = plan_windows(len(frames), frames.image_hw, data_cfg, stride)
@@ -504,6 +535,8 @@ class DepthModel:
     variables: {'params', 'batch_stats'} host arrays.
     name: the folder's name (`@step` when a step was asked for).
     path, step: where the variables came from (step None: the latest / the export's).
+    devices: the local devices `predict` splits a batch over (0: auto; `config.eval.devices`;
+      `on_devices(n)` is the same model on n).
   It is also an `evaluate.Predictor` (`predict(arrays)` on one batch of windows).
   """
 
@@ -519,7 +552,12 @@ class DepthModel:
     self.step = step
     self._model_json = json.dumps(json.loads(model_config.to_json()), sort_keys=True)
     self._eval = json.loads(self.config.eval.to_json())
-    self._batch_size: int | None = None
+    # Where the forward runs is not part of the program's config: every device count shares
+    # one jitted step (one compilation per device count).
+    self.devices = evaluate.check_devices(self._eval.pop("devices", 0), "eval.devices",
+                                          InputError)
+    # requested devices -> evaluate.DataParallelStep; shared with the `on_devices` views.
+    self._runners: dict[int, Any] = {}
 
   @property
   def has_sky(self) -> bool:
@@ -538,30 +576,40 @@ class DepthModel:
     (`sky_prob [B,T,h,w]`, the finest sky head, with `sky`).
 
     A batch smaller than the largest seen is padded by repeating its last element, so the
-    forward compiles once per batch size, and the outputs trimmed.
+    forward compiles once per batch size, and the outputs trimmed. The batch runs data
+    parallel on `self.devices` local devices (0: the most that divide the first batch;
+    `on_devices`, `evaluate.DataParallelStep`), padded to a multiple of their count.
     """
     import jax  # pylint: disable=g-import-not-at-top
+    from drivemvs_jax import evaluate  # pylint: disable=g-import-not-at-top
     if sky and not self.has_sky:
       raise InputError(f"return_sky: model {self.name!r} has no sky heads "
                        "(model.decoder.sky_heads=False)")
     inputs = {k: np.asarray(arrays[k]) for k in batch_lib.REQUIRED_KEYS}
-    b = inputs[batch_lib.IMAGES].shape[0]
-    self._batch_size = max(self._batch_size or 0, b)
-    if b < self._batch_size:
-      pad = self._batch_size - b
-      inputs = {k: np.concatenate([v, np.repeat(v[-1:], pad, axis=0)], axis=0)
-                for k, v in inputs.items()}
-    outputs = self._step()(self.variables, inputs)
+    runner = self._runners.get(self.devices)
+    if runner is None:
+      runner = self._runners[self.devices] = evaluate.DataParallelStep(
+          self._step(), self.devices, key="devices", error=InputError)
+    outputs, b = runner(self.variables, inputs)
     out = {"depth": np.asarray(jax.device_get(outputs["depth"]))[:b]}
     if sky:
       out["sky_prob"] = np.asarray(jax.device_get(outputs["sky_prob"][0]))[:b]  # finest first
     return out
 
+  def on_devices(self, devices: int) -> "DepthModel":
+    """This model with its forward on `devices` local devices (0: auto, `predict`), sharing
+    the variables and the compiled programs."""
+    from drivemvs_jax import evaluate  # pylint: disable=g-import-not-at-top
+    view = copy.copy(self)
+    view.devices = evaluate.check_devices(devices, "devices", InputError)
+    return view
+
   def predict_clip(self, images, K, world_T_cam, lidar: Sequence[Any] | None = None,
                    cam_T_lidar=None, prompt_depth=None, *, prompt_mode: str = "both",
                    stride: int = 0, combine: str = "mean", beams: int = 0,
-                   lidar_beams: int = 64, batch_size: int = 1, return_sky: bool = False,
-                   progress: bool = False) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
+                   lidar_beams: int = 64, batch_size: int = 1, devices: int | None = None,
+                   return_sky: bool = False, progress: bool = False
+                   ) -> np.ndarray | tuple[np.ndarray, np.ndarray]:
     """Metric depth of every frame of a clip (module docstring: windows, crop, prompts).
 
     Args:
@@ -576,7 +624,12 @@ class DepthModel:
       stride: frames between window starts (0: max(T_model // 2, 1)).
       combine: 'mean' (geometric mean over the windows holding a frame) or 'last'.
       beams, lidar_beams: keep `beams` of the sweep's `lidar_beams` beams (0 = all).
-      batch_size: windows per forward call (a larger batch is faster on accelerators).
+      batch_size: windows per forward call (a larger batch is faster on accelerators); with
+        more than one device and batch_size 1, one window per device (batch_size = devices).
+      devices: local devices each forward's windows are split over (data parallel; the depth
+        equals the one-device depth to float32 rounding). None: `config.eval.devices`
+        (default 0); 0: every local device when batch_size is 1, else the most that divide
+        batch_size; N: N devices, each batch padded to a multiple of N.
       return_sky: also return the sky probability.
       progress: tqdm progress bar.
 
@@ -587,7 +640,8 @@ class DepthModel:
     frames = ArrayFrames(images, K, world_T_cam, lidar, cam_T_lidar, prompt_depth)
     return predict_arrays(self, frames, self.config, stride=stride, combine=combine,
                           prompt_mode=prompt_mode, beams=beams, lidar_beams=lidar_beams,
-                          batch_size=batch_size, return_sky=return_sky, progress=progress)
+                          batch_size=batch_size, devices=devices, return_sky=return_sky,
+                          progress=progress)
 
   def __repr__(self) -> str:
     return (f"DepthModel({self.name!r}, path={str(self.path)!r}, step={self.step}, "
@@ -623,5 +677,5 @@ def load(path: str | os.PathLike, step: int | None = None,
 
 
 __all__ = ["ArrayFrames", "COMBINE_MODES", "DepthModel", "FrameSource", "InputError",
-           "PROMPT_MODES", "WindowPlan", "load", "plan_windows", "predict_arrays",
-           "run_windows", "sliding_windows", "to_native"]
+           "PROMPT_MODES", "WindowPlan", "data_parallel", "load", "plan_windows",
+           "predict_arrays", "run_windows", "sliding_windows", "to_native"]

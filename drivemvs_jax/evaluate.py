@@ -29,6 +29,15 @@ Anything with a `name` and `predict(arrays) -> {"depth": [B,T,H,W] float32 metre
 model and its variables behind a jitted `make_eval_step`; `drivemvs_jax.baselines` has the
 prompt-densification baselines (`densify_nearest`, `densify_linear`) and `constant` / `oracle`.
 
+Devices: a model's batches run data parallel over `eval.devices` local devices (0, the
+default: the most local devices that divide `eval.batch_size`, so batches of 8 use all of an
+8-GPU host and the default batch of 1 uses one device; N: exactly N, each batch padded to a
+multiple of N). The batch of clips is split along its batch axis over the 'data' axis of an
+N x 1 x 1 mesh (`train.sharding.local_data_mesh`, `batch_sharding`), the variables are
+replicated (`NamedSharding(mesh, P())`)
+and the one jitted step runs on all N (`DataParallelStep`); the metrics equal the
+single-device run's to float32 rounding. On one device nothing changes.
+
 Suites (`--suite` names)
 ------------------------
   synthetic            the held-out synthetic benchmark (eval seeds >= 1,000,000), all
@@ -98,7 +107,8 @@ Outputs in `out_dir`
 
 Config keys (`config.eval`, defaults in `default_eval_config`)
 ----------------------------------------------------------------
-suites, batch_size, max_frames (0 = all; rounded up to whole batches), num_pictures,
+suites, batch_size, devices (0 = auto, see Devices above), max_frames (0 = all; rounded up to
+whole batches), num_pictures,
 prompt_mode ('both' | 'cur_only' | 'src_only' | 'none' | 'all'), depth_range ('auto':
 prompts when the clip has any, else the pose heuristic | 'prompt' | 'heuristic' | 'gt' | 'fixed'
 | 'mvsanywhere': the model's in-graph pose heuristic | 'release': the model's in-graph release
@@ -207,39 +217,122 @@ def make_eval_step(model, config: ml_collections.ConfigDict | None = None
   return jax.jit(eval_step)
 
 
+def check_devices(value: Any, key: str = "eval.devices",
+                  error: type[ValueError] = EvalConfigError) -> int:
+  """`value` as a device count (`eval.devices`, predict's `--devices`): 0 = auto, else >= 1."""
+  if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+    raise error(f"{key}={value!r}: expected 0 (auto: every local device that divides the batch) "
+                "or a number of local devices >= 1")
+  return int(value)
+
+
+def resolve_devices(requested: Any, batch_size: int | None = None, key: str = "eval.devices",
+                    error: type[ValueError] = EvalConfigError) -> int:
+  """How many of this process's local devices a batch of `batch_size` rows runs on.
+
+  `requested` N >= 1: N (at most the local device count). 0 (auto): the most local devices
+  that divide `batch_size` (every one with `batch_size` None): 8 devices and batches of 2 run
+  on 2, of 12 on 6, of 16 on 8.
+  """
+  import jax  # pylint: disable=g-import-not-at-top
+  n = check_devices(requested, key, error)
+  local = jax.local_device_count()
+  if n == 0:
+    if batch_size is None:
+      return local
+    return max(k for k in range(1, local + 1) if int(batch_size) % k == 0)
+  if n > local:
+    raise error(f"{key}={n}: this process has {local} local {jax.default_backend()} "
+                f"device(s); expected 0 (auto) or 1..{local}")
+  return n
+
+
+class DataParallelStep:
+  """A jitted eval step run on fixed-size batches, data parallel over local devices.
+
+  `step(variables, arrays) -> outputs` (`make_eval_step`) runs on N local devices, N =
+  `devices` or, with 0 (auto), `resolve_devices(0, B)` of the first batch's B. On one device
+  the step gets the host arrays, as it always did. On N > 1 it runs on the 1-D data mesh of
+  the first N local devices (`train.sharding.local_data_mesh`): the variables replicated on it
+  once (`NamedSharding(mesh, P())`), every batch split along its batch axis B over 'data'
+  (`sharding.batch_sharding`: P(('data', 'fsdp')), fsdp = 1), so the same jitted step runs
+  SPMD with B / N rows per device. Each batch is padded by repeating its last row to the
+  largest batch seen, rounded up to a multiple of N, so the step compiles once per device
+  count (and batch size); callers drop the padding rows.
+  """
+
+  def __init__(self, step: Callable[[Any, Arrays], Any], devices: int = 0, *,
+               key: str = "eval.devices", error: type[ValueError] = EvalConfigError):
+    self.step = step
+    self._key, self._error = key, error
+    requested = check_devices(devices, key, error)
+    self.num_devices: int | None = (resolve_devices(requested, None, key, error) if requested
+                                    else None)
+    self.batch_size: int | None = None     # the padded batch B of every call
+    self._mesh = None
+    self._variables: Any = None            # the host variables last placed, and their copies
+    self._placed: Any = None
+
+  def __call__(self, variables: Any, inputs: Mapping[str, np.ndarray]) -> tuple[Any, int]:
+    """(the step's outputs on the padded batch, unfetched, [B_padded, ...]; the real B)."""
+    import jax  # pylint: disable=g-import-not-at-top
+    b = int(next(iter(inputs.values())).shape[0])
+    if self.num_devices is None:
+      self.num_devices = resolve_devices(0, b, self._key, self._error)
+    n = self.num_devices
+    self.batch_size = -(-max(b, self.batch_size or 0) // n) * n
+    pad = self.batch_size - b
+    if pad:
+      inputs = {k: np.concatenate([v, np.repeat(v[-1:], pad, axis=0)], axis=0)
+                for k, v in inputs.items()}
+    if n == 1:
+      return self.step(variables, inputs), b
+    from drivemvs_jax.train import sharding  # pylint: disable=g-import-not-at-top
+    if self._mesh is None:
+      self._mesh = sharding.local_data_mesh(n)
+    if variables is not self._variables:
+      self._placed = jax.device_put(variables, sharding.replicated(self._mesh))
+      self._variables = variables
+    arrays = jax.device_put(dict(inputs), sharding.batch_sharding(self._mesh))
+    return self.step(self._placed, arrays), b
+
+
 class ModelPredictor:
   """A Flax model with its variables as a `Predictor` (jitted, fixed batch shape).
 
   Only the model inputs of the batch contract (`batch.REQUIRED_KEYS`) go to the device, never
   the ground truth. A batch smaller than the first one seen (the eval split's last batch) is
   padded by repeating its last element, so the step compiles once, and the outputs trimmed.
+  The batches run data parallel on `devices` local devices (default `eval.devices`; 0: the
+  most local devices that divide the first batch; `DataParallelStep`).
   `uses_batch_range` is False when the model computes its own range (`eval.depth_range`
   'mvsanywhere' or 'release', then `model_range_rule`): frames.csv then logs no range for it,
   and that rule.
   """
 
   def __init__(self, model, variables, config: ml_collections.ConfigDict | None = None,
-               name: str = "model"):
+               name: str = "model", devices: int | None = None):
     self.model = model
     self.variables = variables
     self.name = name
-    rule = eval_config(config).depth_range
+    ecfg = eval_config(config)
+    rule = ecfg.depth_range
     self.model_range_rule = rule if rule in depth_ranges.MODEL_RANGE_RULES else None
     self.uses_batch_range = self.model_range_rule is None
+    self.devices = check_devices(ecfg.devices if devices is None else devices)
     self._step = make_eval_step(model, config)
-    self._batch_size: int | None = None
+    self._runner = DataParallelStep(self._step, self.devices)
+
+  @property
+  def num_devices(self) -> int | None:
+    """The local devices the batches run on (None until the first batch under auto)."""
+    return self._runner.num_devices
 
   def predict(self, arrays: Arrays) -> dict[str, np.ndarray]:
     import jax  # pylint: disable=g-import-not-at-top
     inputs = {k: np.asarray(arrays[k]) for k in batch_lib.REQUIRED_KEYS}
-    b = inputs[batch_lib.IMAGES].shape[0]
-    if self._batch_size is None or b > self._batch_size:
-      self._batch_size = b
-    if b < self._batch_size:
-      pad = self._batch_size - b
-      inputs = {k: np.concatenate([v, np.repeat(v[-1:], pad, axis=0)], axis=0)
-                for k, v in inputs.items()}
-    outputs = jax.device_get(self._step(self.variables, inputs))
+    outputs, b = self._runner(self.variables, inputs)
+    outputs = jax.device_get(outputs)
     return jax.tree_util.tree_map(lambda x: np.asarray(x)[:b], outputs)
 
 
@@ -292,6 +385,7 @@ def build_model_predictor(workdir: str | os.PathLike, config: ml_collections.Con
                             json.loads(config.model.to_json())):
     _log.info("%s: using the run's own model config (config.json), not --config's", workdir)
   model = drivemvs.build_model(model_config)
+  resolve_devices(eval_config(config).devices)  # a bad count fails before the variables load
   variables = load_variables(workdir, step)
   name = name or pathlib.Path(workdir).resolve().name + (f"@{step}" if step is not None else "")
   return ModelPredictor(model, variables, config, name=name)
@@ -307,6 +401,7 @@ def default_eval_config() -> ml_collections.ConfigDict:
   c = ml_collections.ConfigDict()
   c.suites = ("synthetic",)
   c.batch_size = 1
+  c.devices = 0                     # local devices per batch; 0: the most that divide batch_size
   c.max_frames = 0
   c.num_pictures = 4
   c.prompt_mode = "both"            # 'both' | 'cur_only' | 'src_only' | 'none' | 'all'
@@ -377,7 +472,8 @@ def eval_config(config: ml_collections.ConfigDict | None) -> ml_collections.Conf
 def check_eval_config(config: ml_collections.ConfigDict | None) -> ml_collections.ConfigDict:
   """`config.eval` (defaults filled in) after checking the switches; EvalConfigError otherwise.
 
-  Checked: `prompt_mode`, `depth_range`, `synthetic.gt`, `np_radius`, `tae_release_tolerance`.
+  Checked: `prompt_mode`, `depth_range`, `synthetic.gt`, `np_radius`, `tae_release_tolerance`,
+  `devices` (its type; the count against the local devices when a model predictor is built).
   """
   ecfg = eval_config(config)
   try:
@@ -396,6 +492,7 @@ def check_eval_config(config: ml_collections.ConfigDict | None) -> ml_collection
   tol = ecfg.tae_release_tolerance
   if not isinstance(tol, (int, float)) or not tol > 0:
     raise EvalConfigError(f"eval.tae_release_tolerance={tol!r}: expected a number > 0")
+  check_devices(ecfg.devices)
   return ecfg
 
 
@@ -1120,11 +1217,13 @@ def main(config: ml_collections.ConfigDict | None, out: str, workdirs: Sequence[
 
 
 __all__ = [
-    "BENCHMARK_SUITES", "DegradedLidarSequence", "EvalConfigError", "ModelPredictor", "Predictor",
+    "BENCHMARK_SUITES", "DataParallelStep", "DegradedLidarSequence", "EvalConfigError",
+    "ModelPredictor", "Predictor",
     "SUITES", "SWEEP_SUITES", "SYNTHETIC_GT_VIEWS", "Setting", "SuitePromptMode",
     "blind_reference", "no_prompts", "build_model_predictor", "build_predictors",
-    "check_eval_config", "comparison_table", "default_eval_config", "eval_config",
+    "check_devices", "check_eval_config", "comparison_table", "default_eval_config", "eval_config",
     "evaluate_setting", "load_config_file", "load_variables", "main", "run_model_config",
-    "make_eval_step", "prepare_batch", "recompute_depth_range", "run_evaluation", "suite_key",
+    "make_eval_step", "prepare_batch", "recompute_depth_range", "resolve_devices",
+    "run_evaluation", "suite_key",
     "suite_settings", "with_defaults", "with_prompt_mode",
 ]

@@ -25,6 +25,13 @@ How it runs
   from each view's own LiDAR sweep, depth range from the prompts). `--prompt_mode` keeps the
   prompts of every view (`both`), the reference only, the sources only or none; the range then
   comes from the kept prompts. `--batch_size` windows go through the model at once.
+* `--devices N` splits each call's windows over N local devices (data parallel: the batch
+  sharded along its batch axis, the weights replicated, one jitted program on all N; the depth
+  equals the one-device run's to float32 rounding). By default (the config's `eval.devices`,
+  0 = auto) every local device when `--batch_size` is 1 (which then becomes N: one window per
+  device per call), else the most local devices that divide `--batch_size`; a batch is padded
+  to a multiple of N. On a one-device machine nothing changes; `--devices 1` keeps one device.
+  Baselines ignore it. `predict.json` records the `devices` and `batch_size` that ran.
 * A frame that appears in several windows gets `combine='mean'`: the geometric mean of its
   predictions (mean in log depth, so scale errors average symmetrically), or `'last'`: the
   prediction of the latest window that holds it (the most future context). A frame is written
@@ -42,7 +49,8 @@ Outputs in `--out`, per frame `NNNNNN` (the clip's frame index)
   ply/NNNNNN.ply     binary little-endian point cloud in the clip's world frame (the frame of
                      poses.txt), coloured by the image, every `ply_stride`-th pixel per axis
   depth.mp4          with --video: the vis pictures at the clip's fps (cv2 'mp4v')
-  predict.json       what was run (predictor, windows, stride, combine, crop box, sizes)
+  predict.json       what was run (predictor, windows, stride, combine, crop box, sizes,
+                     batch_size and devices as run)
 
 A bad folder, file or option is one line `python -m drivemvs_jax.predict: error: ...` naming
 it, exit status 2.
@@ -165,7 +173,7 @@ class _ClipFrames:
 def predict_clip(predictor, clip_dir: str | os.PathLike, out_dir: str | os.PathLike,
                  config: ml_collections.ConfigDict | None = None, *, stride: int = 0,
                  combine: str = "mean", beams: int = 0, lidar_beams: int = 64,
-                 prompt_mode: str = "both", batch_size: int = 1,
+                 prompt_mode: str = "both", batch_size: int = 1, devices: int | None = None,
                  ply: bool = True, ply_stride: int = 2, ply_max_depth: float | None = None,
                  video: bool = False, max_frames: int = 0, progress: bool = True
                  ) -> dict[str, Any]:
@@ -185,7 +193,11 @@ def predict_clip(predictor, clip_dir: str | os.PathLike, out_dir: str | os.PathL
     beams: keep this many LiDAR beams (0 = all).
     lidar_beams: beams of the clip's LiDAR (for beam downsampling).
     prompt_mode: which views keep their LiDAR prompt ('both', 'cur_only', 'src_only', 'none').
-    batch_size: windows per predictor call.
+    batch_size: windows per predictor call; with a model on more than one device, 1 becomes
+      the device count (one window per device).
+    devices: local devices a model's calls are split over (`api.data_parallel`; None: the
+      model's `config.eval.devices`, default 0 = every local device when batch_size is 1,
+      else the most that divide it); baselines ignore it.
     ply, ply_stride, ply_max_depth: point-cloud export, pixel subsampling, far cut.
     video: also write depth.mp4.
     max_frames: only the first max_frames frames (0 = all).
@@ -195,6 +207,7 @@ def predict_clip(predictor, clip_dir: str | os.PathLike, out_dir: str | os.PathL
     The summary written to predict.json.
   """
   api.check_options(combine, prompt_mode, stride, batch_size)
+  predictor, batch_size, num_devices = api.data_parallel(predictor, devices, batch_size)
   data_cfg = (config.data if config is not None and "data" in config
               else data_config_lib.default_data_config())
   seq = open_clip(clip_dir)
@@ -219,7 +232,7 @@ def predict_clip(predictor, clip_dir: str | os.PathLike, out_dir: str | os.PathL
       "num_sources": int(data_cfg.num_sources), "model_hw": list(plan.model_hw),
       "image_hw": list(seq.image_hw), "crop_box_xywh": list(plan.crop_box),
       "lidar": seq.has_lidar, "prompt_images": seq.has_prompt, "beams": int(beams),
-      "batch_size": int(batch_size),
+      "batch_size": int(batch_size), "devices": num_devices,
       "depth_png_scale": visualize.KITTI_DEPTH_SCALE,
       "ply": ply, "ply_stride": ply_stride, "video": bool(video and writer.want_video),
   }
@@ -258,7 +271,12 @@ def main(argv: Sequence[str] | None = None) -> int:
   parser.add_argument("--combine", choices=COMBINE_MODES, default="mean")
   parser.add_argument("--prompt_mode", choices=prompt_modes.PROMPT_MODES, default="both",
                       help="which views keep their LiDAR prompt")
-  parser.add_argument("--batch_size", type=int, default=1, help="windows per forward call")
+  parser.add_argument("--batch_size", type=int, default=1,
+                      help="windows per forward call (1 with several devices: one per device)")
+  parser.add_argument("--devices", type=int, default=None,
+                      help="local devices each call's windows are split over (default: the "
+                           "config's eval.devices, 0 = every local device when --batch_size "
+                           "is 1, else the most that divide it)")
   parser.add_argument("--beams", type=int, default=0, help="keep this many LiDAR beams")
   parser.add_argument("--lidar_beams", type=int, default=64, help="beams of the clip's LiDAR")
   parser.add_argument("--ply_stride", type=int, default=2)
@@ -276,7 +294,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     summary = predict_clip(predictor, args.clip, args.out, config, stride=args.stride,
                            combine=args.combine, beams=args.beams, lidar_beams=args.lidar_beams,
                            prompt_mode=args.prompt_mode, batch_size=args.batch_size,
-                           ply=not args.no_ply, ply_stride=args.ply_stride,
+                           devices=args.devices, ply=not args.no_ply, ply_stride=args.ply_stride,
                            ply_max_depth=args.ply_max_depth, video=args.video,
                            max_frames=args.max_frames, progress=not args.quiet)
   except (api.InputError, clip_folder.ClipFormatError, evaluate.EvalConfigError,

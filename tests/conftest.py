@@ -63,6 +63,7 @@ _LONGEST_FIRST = (
     "tests/models/test_release_zero_init.py",
     "tests/eval/test_evaluate.py",
     "tests/eval/test_predict.py",
+    "tests/eval/test_multi_device.py",
     "tests/test_accelerator_check.py",
     "tests/train/test_builder.py",
     "tests/models/test_drivemvs.py",

@@ -1,4 +1,5 @@
-"""Shared helpers of the evaluation tests: one exported synthetic clip per session, a stand-in model.
+"""Shared helpers of the evaluation tests: one exported synthetic clip per session, a stand-in
+model, and a workdir with random weights of the `test` variant (the API and multi-device tests).
 
 The clip (12 frames at 64x96 with LiDAR, eval seed 1,000,000) is exported once into pytest's
 session base temp folder and reused by both test files; `no_lidar_copy` makes a LiDAR-free copy.
@@ -11,6 +12,9 @@ import shutil
 
 import flax.linen as nn
 import jax.numpy as jnp
+import numpy as np
+
+from drivemvs_jax.data import clip_folder
 
 CLIP_FRAMES = 12
 CLIP_HW = (64, 96)
@@ -66,3 +70,63 @@ class StandInDepth(nn.Module):
     logits = x.reshape(b, t, h, w)
     return {"depth": jnp.exp(lo + (hi - lo) * nn.sigmoid(logits)), "logits": logits,
             "aux": {"unused": logits}}
+
+
+# The Python API, the CLI and exported weights on one tiny model (test_predict, test_multi_device)
+
+MODEL_HW = (64, 96)   # the smallest input the `test` variant takes (CLIP_HW)
+
+
+def random_variables(shapes, rng):
+  """Variables of the given shapes: N(0, 0.05) weights, norm scales and BatchNorm variances
+  near 1, means 0. No initialisation is compiled (the network's own zero-initialised branches
+  are awake too, so the prompts matter)."""
+  def value(path, leaf):
+    name = str(getattr(path[-1], "key", path[-1]))
+    shape, dtype = leaf.shape, leaf.dtype
+    if not np.issubdtype(dtype, np.floating):
+      return np.zeros(shape, dtype)
+    if name in ("var", "scale"):
+      return (1.0 + 0.05 * np.abs(rng.standard_normal(shape))).astype(dtype)
+    if name == "mean":
+      return np.zeros(shape, dtype)
+    return (0.05 * rng.standard_normal(shape)).astype(dtype)
+  import jax  # pylint: disable=g-import-not-at-top
+  return jax.tree_util.tree_map_with_path(value, shapes)
+
+
+def random_test_variant_workdir(tmp_path_factory) -> pathlib.Path:
+  """A run's workdir as train.py leaves it (config.json, checkpoints/1/state) with random
+  variables of the `test` variant."""
+  import jax  # pylint: disable=g-import-not-at-top
+  from flax.core import meta  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.config_lib import base_config  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.models import drivemvs  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.train import checkpoint  # pylint: disable=g-import-not-at-top
+  config = base_config(variant="test", image_hw=MODEL_HW, frames=2, sources=2, batch_size=1,
+                       num_steps=1)
+  model = drivemvs.build_model(config.model)
+  batch = drivemvs.example_batch(config.model, frames=2, views=3, image_hw=MODEL_HW)
+  shapes = meta.unbox(jax.eval_shape(lambda: drivemvs.init_variables(model, batch,
+                                                                     jax.random.key(0))))
+  variables = random_variables(dict(shapes), np.random.default_rng(3))
+  root = tmp_path_factory.mktemp("api_run")
+  checkpoint.write_config(root, config)
+  with checkpoint.Checkpointer(root / checkpoint.CHECKPOINT_SUBDIR, keep=None,
+                               async_save=False) as ck:
+    ck.save(1, {"step": np.int32(1), **variables}, force=True)
+  return root
+
+
+API_FRAMES = 3  # of the clip: 2 windows of T = 2 (frame 1 in both)
+
+
+def clip_arrays(clip: pathlib.Path, frames: int = API_FRAMES) -> dict:
+  """The clip folder's first frames as a user holds them (world_T_cam straight from
+  poses.txt, as read_clip reads it)."""
+  seq = clip_folder.read_clip(clip)
+  rows = np.loadtxt(clip / "poses.txt", dtype=np.float64).reshape(-1, 3, 4)[:frames]
+  world_T_cam = np.concatenate([rows, np.tile([[[0.0, 0.0, 0.0, 1.0]]], (frames, 1, 1))], 1)
+  return dict(images=np.stack([seq.image(i) for i in range(frames)]), K=seq.K[:frames],
+              world_T_cam=world_T_cam, lidar=[seq.lidar(i) for i in range(frames)],
+              cam_T_lidar=seq.cam_T_lidar)
