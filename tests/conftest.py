@@ -51,8 +51,9 @@ def _has_gpu() -> bool:
 
 
 # The files that take longest (CI's --durations), longest first. CI runs the suite on 2
-# workers that take whole files (`-n 2 --dist loadfile`, so module fixtures are built once);
-# handing out the long files first keeps one of them from starting last on its own.
+# workers that take whole files (`-n 2 --dist loadfile`, so module fixtures are built once) in
+# this order (`--no-loadscope-reorder`; xdist would otherwise hand out the files with the most
+# tests first): the long files alternate between the workers and none starts last on its own.
 _LONGEST_FIRST = (
     "tests/train/test_loop.py",
     "tests/models/test_full_model.py",
