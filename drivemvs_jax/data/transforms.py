@@ -98,14 +98,7 @@ def crop_resize_sparse(depth: np.ndarray, box: tuple[int, int, int, int],
   out_h, out_w = int(out_hw[0]), int(out_hw[1])
   out_rows = np.floor((rows + 0.5) * (out_h / h)).astype(np.int64)
   out_cols = np.floor((cols + 0.5) * (out_w / w)).astype(np.int64)
-  out = np.zeros((out_h, out_w), np.float32)
-  linear = out_rows * out_w + out_cols
-  order = np.lexsort((z, linear))  # by pixel, then nearest first
-  linear, z = linear[order], z[order]
-  first = np.ones(linear.shape, bool)
-  first[1:] = linear[1:] != linear[:-1]
-  out.reshape(-1)[linear[first]] = z[first]
-  return out
+  return lidar_lib.nearest_return_depth(out_rows, out_cols, z, (out_h, out_w))
 
 
 def crop_resize_K(K: np.ndarray, box: tuple[int, int, int, int], out_hw: tuple[int, int]

@@ -23,6 +23,7 @@ import cv2
 import numpy as np
 
 from drivemvs_jax import conventions
+from drivemvs_jax.geometry import lidar
 
 NUM_COEFFICIENTS = 5  # k1 k2 p1 p2 k3
 
@@ -92,9 +93,8 @@ def undistort_sparse_depth(depth: np.ndarray, K: np.ndarray, coefficients: np.nd
   depth = np.asarray(depth, np.float32)
   h, w = depth.shape
   rows, cols = np.nonzero(depth > 0)
-  out = np.zeros((h, w), np.float32)
   if rows.size == 0:
-    return out
+    return np.zeros((h, w), np.float32)
   z = depth[rows, cols]
   # Pixel centres in OpenCV's convention (integers) through its K; back to ours (+0.5).
   centres = np.stack([cols, rows], -1).astype(np.float64)[:, None, :]
@@ -104,11 +104,4 @@ def undistort_sparse_depth(depth: np.ndarray, K: np.ndarray, coefficients: np.nd
   u = np.floor(pinhole[:, 0]).astype(np.int64)
   v = np.floor(pinhole[:, 1]).astype(np.int64)
   inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-  u, v, z = u[inside], v[inside], z[inside]
-  linear = v * w + u
-  order = np.lexsort((z, linear))  # by pixel, then nearest first
-  linear, z = linear[order], z[order]
-  first = np.ones(linear.shape, bool)
-  first[1:] = linear[1:] != linear[:-1]
-  out.reshape(-1)[linear[first]] = z[first]
-  return out
+  return lidar.nearest_return_depth(v[inside], u[inside], z[inside], (h, w))

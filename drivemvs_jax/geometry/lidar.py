@@ -100,12 +100,21 @@ def project_points_to_depth(points_cam: np.ndarray, K: np.ndarray, hw: tuple[int
   Returns:
     depth: [H,W] float32 metres, 0 where no point falls; the nearest point wins per pixel.
   """
-  height, width = int(hw[0]), int(hw[1])
   rows, cols, z, _ = project_points_to_pixels(points_cam, K, hw, min_depth)
+  return nearest_return_depth(rows, cols, z, hw)
+
+
+def nearest_return_depth(rows: np.ndarray, cols: np.ndarray, z: np.ndarray,
+                         hw: tuple[int, int]) -> np.ndarray:
+  """The z-buffer: returns [P] at integer pixels (rows, cols) inside `hw`, depths `z`, as a
+  sparse depth map [H,W] float32 (0 where none lands), the nearest return winning per pixel.
+  (LiDAR projection, sparse-depth resampling and undistortion all land returns this way.)"""
+  height, width = int(hw[0]), int(hw[1])
   depth = np.zeros((height, width), np.float32)
-  if z.size == 0:
+  if np.size(z) == 0:
     return depth
-  linear = rows * width + cols
+  linear = np.asarray(rows, np.int64) * width + np.asarray(cols, np.int64)
+  z = np.asarray(z)
   order = np.lexsort((z, linear))  # by pixel, then nearest first
   linear, z = linear[order], z[order]
   first = np.ones(linear.shape, bool)
