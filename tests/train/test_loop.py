@@ -183,7 +183,7 @@ def _committed_steps(work):
 def test_sigterm_checkpoints_the_step_and_resumes_exactly(run_a, tmp_path, cache_dir):
   """SIGTERM a moment after a random step k is logged: the run exits 0 having committed a
   checkpoint at the step it stopped at (k or the next; odd steps are no periodic save) and
-  no eval; the second invocation resumes there (profiling steps 9-10 on the way). Losses of
+  no eval; the second invocation resumes there (profiling its first steps on the way). Losses of
   every step, the data iterator states both runs saved and the final parameters equal run
   A's bits (the loop prefetches one batch: the saved state must be of the consumed one)."""
   work_a, _ = run_a
@@ -215,8 +215,10 @@ def test_sigterm_checkpoints_the_step_and_resumes_exactly(run_a, tmp_path, cache
   train_t, evals_t = _metrics(work)
   assert sorted(train_t) == list(range(1, stop + 1)) and not evals_t, (k, delay)
 
+  # The resumed run traces its first steps (up to 2): the stop step is random and may be 9.
+  profile_start, profile_count = stop + 1, min(2, STEPS - stop)
   logs = _run_subprocess(work, {"train.compilation_cache_dir": cache_dir,
-                                "train.profile_steps": [STEPS - 1, 2]})
+                                "train.profile_steps": [profile_start, profile_count]})
   assert f"resumed from {work / 'checkpoints'} step {stop} (workdir)" in logs[0]
   train_k, _ = _metrics(work)
   train_a, _ = _metrics(work_a)
@@ -234,7 +236,8 @@ def test_sigterm_checkpoints_the_step_and_resumes_exactly(run_a, tmp_path, cache
     np.testing.assert_array_equal(pk[key], pa[key], err_msg=key)
   traces = list((work / "profile" / "plugins" / "profile").glob("*/*.xplane.pb"))
   assert len(traces) == 1 and traces[0].stat().st_size > 0, traces
-  assert "profile of steps 9-10 written to" in logs[0]
+  profile_end = profile_start + profile_count - 1
+  assert f"profile of steps {profile_start}-{profile_end} written to" in logs[0], (k, delay, stop)
 
 
 def test_tensorboard_events_of_a_run(run_a):
