@@ -1,4 +1,4 @@
-"""The loop tests' config: the `test` model variant at 64x96, T=2, N=2 (test helper).
+"""The loop tests' config: the `test` model variant at 64x96, T=2, N=2, batch 4 (test helper).
 
 `get_config(overrides)` takes a dict of dotted keys ('train.num_steps': 10, ...). The schedule
 lengths are fixed (not derived from num_steps) so that runs of different lengths compile the
@@ -9,15 +9,16 @@ from drivemvs_jax.config_lib import base_config
 
 
 def get_config(overrides=None):
-  c = base_config(variant="test", image_hw=(64, 96), frames=2, sources=2, batch_size=8,
+  c = base_config(variant="test", image_hw=(64, 96), frames=2, sources=2, batch_size=4,
                   num_steps=10)
   c.optim.schedules.matching.boundaries = (3,)
   c.optim.schedules.tcc.num_steps = 100
   c.optim.schedules.mono.num_steps = 100
-  # Reduction-order noise between 1 and 8 devices grows through the optimiser: with the
-  # paper's rates the losses differed by 2.5e-6 (relative) at step 3 and 1.06e-4 at step 9
-  # (Adam eps 1e-6 instead of 1e-8 did not change that). A fifth of the rates slows the
-  # growth so that 10 steps stay within the rtol 1e-4 the sharding test holds them to.
+  # Reduction-order noise between 1 and several devices grows through the optimiser: with the
+  # paper's rates the losses of 1 and 8 devices (batch 8) differed by 2.5e-6 (relative) at
+  # step 3 and 1.06e-4 at step 9 (Adam eps 1e-6 instead of 1e-8 did not change that). A
+  # fifth of the rates slows the growth (tests/train/test_loop.py::_compare has the measured
+  # differences).
   for group in ("matching", "tcc", "mono"):
     c.optim.schedules[group].base_lr *= 0.2
   # Modality dropout draws per batch position; the pipeline's record sharding orders a global

@@ -2,6 +2,7 @@
 
 import jax
 import numpy as np
+from jax.sharding import PartitionSpec as P
 
 import loop_test_config
 from drivemvs_jax import batch as batch_lib
@@ -19,7 +20,10 @@ def _shapes(config):
 
 
 def test_abstract_state_is_the_initialised_state_and_the_step_lowers_on_it():
-  config = loop_test_config.get_config({"train.fsdp_min_size": 8192})
+  """On data=4 x fsdp=2 (8 devices, batch 8): the initialised state is the abstract state,
+  leaf by leaf (shape, dtype, sharding); FSDP splits the parameters and Adam's moments as
+  the loop trains them; the jitted step lowers on the abstract state."""
+  config = loop_test_config.get_config({"train.batch_size": 8})
   mesh = sharding.make_mesh({"data": 4, "fsdp": 2, "tensor": 1})
   shapes = _shapes(config)
   training = builder.build_training(config, shapes, mesh)
@@ -31,12 +35,28 @@ def test_abstract_state_is_the_initialised_state_and_the_step_lowers_on_it():
   for (path, x), (_, a) in zip(got, want):
     assert (x.shape, x.dtype) == (a.shape, a.dtype), jax.tree_util.keystr(path)
     assert x.sharding.is_equivalent_to(a.sharding, x.ndim), jax.tree_util.keystr(path)
+  # The FSDP layout of the live state: a third or more of the parameters split, the
+  # combiner's qkv kernels on their embed axis, mu and nu of (nearly) every split parameter
+  # split as well, each device holding half of a split array.
+  specs = {jax.tree_util.keystr(p): x.sharding.spec
+           for p, x in jax.tree_util.tree_flatten_with_path(state.params)[0]}
+  fsdp = [p for p, s in specs.items() if "fsdp" in str(s)]
+  assert len(fsdp) > len(specs) // 3, (len(fsdp), len(specs))
+  qkv = [p for p in specs if "combiner" in p and "qkv" in p and "kernel" in p][0]
+  assert specs[qkv] == P("fsdp", None), specs[qkv]
+  opt_sharded = [x for x in jax.tree.leaves(state.opt_state)
+                 if hasattr(x, "sharding") and "fsdp" in str(x.sharding.spec)]
+  assert len(opt_sharded) >= 2 * len(fsdp) - 4
+  x = opt_sharded[0]
+  assert x.addressable_shards[0].data.size * 2 == x.size
   # train.fsdp_min_size reaches the shape-based fallback: with the default (1024) more
-  # unannotated leaves are split, and exactly those of 1024..8191 values.
-  default = builder.build_training(loop_test_config.get_config(), shapes, mesh)
+  # unannotated leaves are split than with 8192, and exactly those of 1024..8191 values.
+  coarse = builder.build_training(
+      loop_test_config.get_config({"train.batch_size": 8, "train.fsdp_min_size": 8192}),
+      shapes, mesh)
   changed = [(x.size, a.spec, b.spec) for x, a, b in zip(
-      jax.tree.leaves(state.params), jax.tree.leaves(training.shardings.params),
-      jax.tree.leaves(default.shardings.params)) if a.spec != b.spec]
+      jax.tree.leaves(state.params), jax.tree.leaves(coarse.shardings.params),
+      jax.tree.leaves(training.shardings.params)) if a.spec != b.spec]
   assert changed
   assert all(1024 <= size < 8192 and set(a) <= {None} and "fsdp" in tuple(b)
              for size, a, b in changed), changed

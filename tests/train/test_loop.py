@@ -1,9 +1,13 @@
 """The training loop end to end on the `test` model (train/loop.py, train/step.py, train.py).
 
-Compiling the test model's init, train and eval steps takes minutes on a 2-core CPU, so the
-runs are shared: one 1-device run `A` (a subprocess, populating a persistent compilation cache
-that the resumed and SIGKILLed runs reuse), one in-process 8-device run `B` (data=4, fsdp=2)
-and one 2-process x 4-device run. Every test here is marked slow.
+Every process here pays about a minute and a half before its first step on a 2-core CPU
+(tracing the train step, loading it from the persistent compilation cache), so the runs are
+few and shared: one uninterrupted 1-device run `A` (a subprocess that populates the cache the
+later 1-device runs load from), one 1-step `init_from` run, one workdir interrupted twice and
+then extended (SIGKILL while a checkpoint is written, SIGTERM at a random step, the finishing
+run, a second invocation with more steps), and one 2-process x 2-device run (data=2, fsdp=2)
+held to run A. The state's FSDP layout is checked without training
+(tests/train/test_builder.py). Every test here is marked slow.
 """
 
 import json
@@ -14,14 +18,12 @@ import re
 import signal
 import time
 
-import jax
 import numpy as np
 import pytest
-from jax.sharding import PartitionSpec as P
 
 import loop_test_config
 import multihost
-from drivemvs_jax.train import checkpoint, loop
+from drivemvs_jax.train import checkpoint
 
 pytestmark = pytest.mark.slow
 STEPS = 10
@@ -103,20 +105,6 @@ def test_init_from_a_run_loads_params_and_batch_stats(run_a, tmp_path, cache_dir
   assert sorted(train) == [1]
 
 
-def test_second_invocation_resumes(run_a, tmp_path, cache_dir):
-  import shutil
-  work_a, _ = run_a
-  work = tmp_path / "resumed"
-  shutil.copytree(work_a, work)
-  logs = _run_subprocess(work, {"train.compilation_cache_dir": cache_dir,
-                                "train.num_steps": STEPS + 2})
-  assert f"resumed from {work / 'checkpoints'} step {STEPS} (workdir)" in logs[0]
-  assert "training from scratch" not in logs[0]
-  train, _ = _metrics(work)
-  assert sorted(train) == list(range(1, STEPS + 3))
-  assert (work / "checkpoints" / str(STEPS + 2)).is_dir()
-
-
 def _seeded_random(test_name):
   """A `random.Random` for a test's kill moments; the seed is printed (pytest shows it with a
   failure) and DRIVEMVS_TEST_SEED=<seed> replays the same draws."""
@@ -125,9 +113,12 @@ def _seeded_random(test_name):
   return random.Random(seed)
 
 
-def _kill_at(work, overrides, step, delay):
-  """Starts the run in `work`, SIGKILLs it `delay` s after it logs `step`; returns its log."""
-  proc = multihost.popen(["loop", CONFIG, str(work), overrides], multihost.worker_env(devices=1))
+def _signal_at(work, overrides, step, delay, signum):
+  """Starts a run in `work` and sends it `signum` `delay` s after it logs `step`.
+
+  Returns (the process, the lines read so far); the caller reads the rest."""
+  proc = multihost.popen(["loop", CONFIG, str(work), json.dumps(overrides)],
+                         multihost.worker_env(devices=1))
   seen = []
   for line in proc.stdout:
     seen.append(line)
@@ -135,43 +126,8 @@ def _kill_at(work, overrides, step, delay):
     if m and int(m.group(1)) >= step:
       break
   time.sleep(delay)
-  proc.send_signal(signal.SIGKILL)
-  proc.wait()
-  assert any(f"step {step}/" in l for l in seen), "".join(seen[-20:])
-  return seen
-
-
-def test_exact_resume_after_sigkill(run_a, tmp_path, cache_dir):
-  """Killed twice, first while the step-k checkpoint is being written (the loop logs step k
-  and then saves it asynchronously), then at a random moment of a later step; the third
-  invocation finishes. Losses of every step and the final parameters equal run A's bits."""
-  work_a, _ = run_a
-  work = tmp_path / "killed"
-  overrides = json.dumps({"train.compilation_cache_dir": cache_dir})
-  rng = _seeded_random("test_exact_resume_after_sigkill")
-  save_step = rng.choice([2, 4])
-  _kill_at(work, overrides, save_step, rng.uniform(0.0, 0.05))
-  # Orbax commits a step by renaming its temporary folder to the step number: what survived
-  # the kill (step 2's save may still have been finishing when step 4 was logged).
-  ckpt_dir = work / "checkpoints"
-  committed = sorted(int(p.name) for p in ckpt_dir.iterdir() if p.name.isdigit()) \
-      if ckpt_dir.is_dir() else []
-  later = rng.randint(save_step + 2, STEPS - 1)
-  log = "".join(_kill_at(work, overrides, later, rng.uniform(0.0, 1.0)))
-  if committed:
-    assert f"step {committed[-1]} (workdir)" in log, (committed, log[-3000:])
-  else:
-    assert "training from scratch" in log, log[-3000:]
-  _run_subprocess(work, {"train.compilation_cache_dir": cache_dir})
-  train_k, _ = _metrics(work)
-  train_a, _ = _metrics(work_a)
-  assert sorted(train_k) == sorted(train_a)
-  for s in train_a:
-    assert train_k[s]["loss"] == train_a[s]["loss"], (s, save_step, later)
-  pa, pk = _final_params(work_a, STEPS), _final_params(work, STEPS)
-  assert sorted(pa) == sorted(pk) and len(pa) > 100
-  for key in pa:
-    np.testing.assert_array_equal(pk[key], pa[key], err_msg=key)
+  proc.send_signal(signum)
+  return proc, seen
 
 
 def _committed_steps(work):
@@ -180,56 +136,71 @@ def _committed_steps(work):
       if ckpt_dir.is_dir() else []
 
 
-def test_sigterm_checkpoints_the_step_and_resumes_exactly(run_a, tmp_path, cache_dir):
-  """SIGTERM a moment after a random step k is logged: the run exits 0 having committed a
-  checkpoint at the step it stopped at (k or the next; odd steps are no periodic save) and
-  no eval; the second invocation resumes there (profiling its first steps on the way). Losses of
-  every step, the data iterator states both runs saved and the final parameters equal run
-  A's bits (the loop prefetches one batch: the saved state must be of the consumed one)."""
+def test_interrupted_runs_resume_exactly_and_a_second_invocation_extends(run_a, tmp_path,
+                                                                        cache_dir):
+  """One workdir through four invocations.
+
+  1. SIGKILL 0-50 ms after step 2 or 4 is logged: the loop logs step k and then saves it
+     asynchronously, so the kill lands while the step-k checkpoint is being written (and
+     in the middle of step k+1); only committed steps survive.
+  2. SIGTERM a moment after a later random step k: the run resumes from what survived,
+     exits 0 having committed a checkpoint at the step it stopped at (k or the next; odd
+     steps are no periodic save) and runs no eval.
+  3. The finishing run resumes there (profiling its first steps on the way). Losses of every
+     step, the data iterator states both runs saved (the loop prefetches one batch: the
+     saved state must be of the consumed one) and the final parameters equal run A's bits.
+  4. A second invocation with 2 more steps resumes from the finished run's last step.
+  """
   work_a, _ = run_a
-  work = tmp_path / "terminated"
-  rng = _seeded_random("test_sigterm_checkpoints_the_step_and_resumes_exactly")
-  k, delay = rng.randint(3, STEPS - 3), rng.uniform(0.0, 0.3)
-  proc = multihost.popen(["loop", CONFIG, str(work),
-                          json.dumps({"train.compilation_cache_dir": cache_dir})],
-                         multihost.worker_env(devices=1))
-  seen = []
-  for line in proc.stdout:
-    seen.append(line)
-    m = re.search(r"step (\d+)/%d" % STEPS, line)
-    if m and int(m.group(1)) >= k:
-      break
-  time.sleep(delay)
-  proc.send_signal(signal.SIGTERM)
+  work = tmp_path / "interrupted"
+  cached = {"train.compilation_cache_dir": cache_dir}
+  rng = _seeded_random("test_interrupted_runs_resume_exactly_and_a_second_invocation_extends")
+  save_step = rng.choice([2, 4])
+  k, delay = rng.randint(save_step + 1, STEPS - 3), rng.uniform(0.0, 0.3)
+  why = dict(save_step=save_step, k=k, delay=delay)
+
+  # 1. SIGKILL while the checkpoint of `save_step` is written.
+  proc, seen = _signal_at(work, cached, save_step, rng.uniform(0.0, 0.05), signal.SIGKILL)
+  proc.wait()
+  assert any(f"step {save_step}/" in l for l in seen), "".join(seen[-20:])
+  # Orbax commits a step by renaming its temporary folder to the step number: what survived
+  # the kill (step 2's save may still have been finishing when step 4 was logged).
+  committed = _committed_steps(work)
+
+  # 2. SIGTERM a moment after step k.
+  proc, seen = _signal_at(work, cached, k, delay, signal.SIGTERM)
   rest, _ = proc.communicate(timeout=600)
   log = "".join(seen) + rest
-  assert proc.returncode == 0, (k, delay, log[-3000:])
+  assert proc.returncode == 0, (why, log[-3000:])
+  if committed:
+    assert f"step {committed[-1]} (workdir)" in log, (committed, why, log[-3000:])
+  else:
+    assert "training from scratch" in log, (why, log[-3000:])
   stopped = re.search(r"preempted: stopped after step (\d+)/%d, checkpoint (\S+) committed"
                       % STEPS, log)
-  assert stopped, (k, delay, log[-3000:])
+  assert stopped, (why, log[-3000:])
   stop = int(stopped.group(1))
-  assert k <= stop < STEPS, (k, delay, stop)
+  assert k <= stop < STEPS, (why, stop)
   assert pathlib.Path(stopped.group(2)) == work / "checkpoints" / str(stop)
-  assert _committed_steps(work)[-1] == stop, (k, delay, _committed_steps(work))
+  assert _committed_steps(work)[-1] == stop, (why, _committed_steps(work))
   assert not list((work / "checkpoints").glob("*tmp*"))
   train_t, evals_t = _metrics(work)
-  assert sorted(train_t) == list(range(1, stop + 1)) and not evals_t, (k, delay)
+  assert sorted(train_t) == list(range(1, stop + 1)) and not evals_t, why
 
-  # The resumed run traces its first steps (up to 2): the stop step is random and may be 9.
+  # 3. The finishing run traces its first steps (up to 2: the stop step may be STEPS - 1).
   profile_start, profile_count = stop + 1, min(2, STEPS - stop)
-  logs = _run_subprocess(work, {"train.compilation_cache_dir": cache_dir,
-                                "train.profile_steps": [profile_start, profile_count]})
+  logs = _run_subprocess(work, {**cached, "train.profile_steps": [profile_start, profile_count]})
   assert f"resumed from {work / 'checkpoints'} step {stop} (workdir)" in logs[0]
   train_k, _ = _metrics(work)
   train_a, _ = _metrics(work_a)
   assert sorted(train_k) == sorted(train_a)
   for s in train_a:
-    assert train_k[s]["loss"] == train_a[s]["loss"], (s, k, delay, stop)
+    assert train_k[s]["loss"] == train_a[s]["loss"], (s, why, stop)
   both = sorted(set(_committed_steps(work)) & set(_committed_steps(work_a)))
   assert STEPS in both
   for s in both:
     data = pathlib.Path("checkpoints", str(s), "data", "process_0-of-1.json")
-    assert (work / data).read_text() == (work_a / data).read_text(), (s, k, delay, stop)
+    assert (work / data).read_text() == (work_a / data).read_text(), (s, why, stop)
   pa, pk = _final_params(work_a, STEPS), _final_params(work, STEPS)
   assert sorted(pa) == sorted(pk) and len(pa) > 100
   for key in pa:
@@ -237,7 +208,15 @@ def test_sigterm_checkpoints_the_step_and_resumes_exactly(run_a, tmp_path, cache
   traces = list((work / "profile" / "plugins" / "profile").glob("*/*.xplane.pb"))
   assert len(traces) == 1 and traces[0].stat().st_size > 0, traces
   profile_end = profile_start + profile_count - 1
-  assert f"profile of steps {profile_start}-{profile_end} written to" in logs[0], (k, delay, stop)
+  assert f"profile of steps {profile_start}-{profile_end} written to" in logs[0], (why, stop)
+
+  # 4. A second invocation of the finished run with more steps continues it.
+  logs = _run_subprocess(work, {**cached, "train.num_steps": STEPS + 2, "train.eval_every": 0})
+  assert f"resumed from {work / 'checkpoints'} step {STEPS} (workdir)" in logs[0]
+  assert "training from scratch" not in logs[0]
+  train, _ = _metrics(work)
+  assert sorted(train) == list(range(1, STEPS + 3))
+  assert (work / "checkpoints" / str(STEPS + 2)).is_dir()
 
 
 def test_tensorboard_events_of_a_run(run_a):
@@ -262,54 +241,35 @@ def test_tensorboard_events_of_a_run(run_a):
   assert len(texts) == 1 and '"num_steps": 10' in texts[0]
 
 
-@pytest.fixture(scope="module")
-def run_b(tmp_path_factory):
-  """In-process, the conftest's 8 host devices: data=4, fsdp=2."""
-  work = tmp_path_factory.mktemp("run_b")
-  config = loop_test_config.get_config({"mesh.data": 4, "mesh.fsdp": 2,
-                                        "train.eval_every": 0})
-  state = loop.train_and_evaluate(config, work)
-  return work, state
-
-
 def _compare(rows, ref):
-  """The total loss to rtol 1e-4 at every step. Step 1 (identical params) to 1e-5 in every
-  term and the gradient norm; after that Adam turns reduction-order noise into parameter
-  differences (measured: gradient norm 3.5e-3, temporal term 1.8e-4 relative by step 4), so
-  the terms and gradient norms are held to 1e-2."""
+  """Every step's loss terms to rtol 1e-4 and the total to 1e-5, the gradient norm to 2e-4.
+
+  Measured between 2 processes x 2 devices (data=2, fsdp=2) and 1 device over 4 steps: the
+  total loss within 2.0e-7 (relative), the terms within 4.3e-6 and the gradient norm within
+  4.8e-6, except step 1's gradient norm at 3.8e-5 (its gradients are summed over the devices'
+  batch slices and reduce-scattered in another order than the 1-device sum)."""
   assert sorted(rows) == sorted(ref)
   steps = sorted(ref)
   np.testing.assert_allclose([rows[s]["loss"] for s in steps], [ref[s]["loss"] for s in steps],
-                             rtol=1e-4)
-  for key in ("loss", "depth", "temporal", "l2_grads"):
-    np.testing.assert_allclose(rows[1][key], ref[1][key], rtol=1e-5, err_msg=key)
+                             rtol=1e-5)
+  for key, rtol in (("depth", 1e-4), ("temporal", 1e-4), ("normals", 1e-4), ("grad", 1e-4),
+                    ("sky", 1e-4), ("l2_grads", 2e-4)):
     np.testing.assert_allclose([rows[s][key] for s in steps], [ref[s][key] for s in steps],
-                               rtol=1e-2, err_msg=key)
+                               rtol=rtol, err_msg=key)
 
 
-def test_sharded_equals_unsharded(run_a, run_b):
-  _compare(_metrics(run_b[0])[0], _metrics(run_a[0])[0])
+TWO_PROCESS_STEPS = 4
 
 
-def test_params_and_opt_state_are_sharded(run_b):
-  _, state = run_b
-  specs = {p: x.sharding.spec for p, x in
-           ((jax.tree_util.keystr(p), x) for p, x in
-            jax.tree_util.tree_flatten_with_path(state.params)[0])}
-  fsdp = [p for p, s in specs.items() if "fsdp" in str(s)]
-  assert len(fsdp) > len(specs) // 3, (len(fsdp), len(specs))
-  qkv = [p for p in specs if "combiner" in p and "qkv" in p and "kernel" in p][0]
-  assert specs[qkv] == P("fsdp", None), specs[qkv]
-  opt_sharded = [x for x in jax.tree.leaves(state.opt_state)
-                 if hasattr(x, "sharding") and "fsdp" in str(x.sharding.spec)]
-  assert len(opt_sharded) >= 2 * len(fsdp) - 4      # mu and nu of (nearly) every sharded param
-  x = opt_sharded[0]
-  assert x.addressable_shards[0].data.size * 2 == x.size
-
-
-def test_two_processes_match_one_process(run_b, tmp_path, cache_dir):
+def test_two_processes_sharded_match_one_device(run_a, tmp_path, cache_dir):
+  """2 processes x 2 devices, data=2 x fsdp=2 (parameters and optimiser state split over
+  the processes' devices, each process reading its own half of the batch): the first steps
+  equal run A's on one device."""
   work = tmp_path / "two"
-  _run_subprocess(work, {"mesh.data": 4, "mesh.fsdp": 2, "train.eval_every": 0,
-                        "train.compilation_cache_dir": cache_dir}, devices=4, num_processes=2)
-  _compare(_metrics(work)[0], _metrics(run_b[0])[0])
-  assert (work / "checkpoints" / str(STEPS) / "data" / "process_1-of-2.json").exists()
+  _run_subprocess(work, {"mesh.data": 2, "mesh.fsdp": 2, "train.eval_every": 0,
+                        "train.num_steps": TWO_PROCESS_STEPS,
+                        "train.compilation_cache_dir": cache_dir}, devices=2, num_processes=2)
+  ref = {s: r for s, r in _metrics(run_a[0])[0].items() if s <= TWO_PROCESS_STEPS}
+  _compare(_metrics(work)[0], ref)
+  last = work / "checkpoints" / str(TWO_PROCESS_STEPS) / "data"
+  assert (last / "process_1-of-2.json").exists()
