@@ -33,8 +33,9 @@ def source_config(reader: str, root: str = "", weight: float = 1.0, **overrides
 
   Fields:
     reader: key of `drivemvs_jax.data.sources.READERS` (synthetic, clip, vkitti2, tartanair,
-      tartanground, mvssynth, kitti_raw, ddad, waymo).
-    root: dataset root on disk ('' for synthetic).
+      tartanground, mvssynth, kitti_raw, ddad, waymo, packed).
+    root: dataset root on disk ('' for synthetic); for `packed` the folder that
+      `python -m drivemvs_jax.data.pack` wrote (or one holding train/ and eval/ packs).
     root_hint: how to set `root`, said when it does not exist (configs/full.py: set
       --config.data_root, which every root follows); '' names the source's own `root` flag.
     weight: relative sampling weight in the training mixture.

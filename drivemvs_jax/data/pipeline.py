@@ -136,7 +136,8 @@ def _open_source(data_cfg, name: str, src_cfg, split: str) -> list[Any]:
     return sources_lib.open_source(src_cfg, split)
   except base.DataError as e:
     root = str(src_cfg.get("root", "") or "")
-    if src_cfg.reader == "synthetic" or (root and pathlib.Path(root).exists()):
+    # A remote root (gs://..., the packed reader's epath) keeps the reader's own message.
+    if src_cfg.reader == "synthetic" or (root and ("://" in root or pathlib.Path(root).exists())):
       raise
     group = "eval_sources" if split == "eval" and len(data_cfg.eval_sources) else "sources"
     hint = src_cfg.get("root_hint", "") or f"set --config.data.{group}.{name}.root"

@@ -9,6 +9,7 @@
   tartanair     TartanAir (NED poses converted to OpenCV); tartanground in the same layout
   mvssynth      MVS-Synth (EXR depth, JSON cameras)
   kitti_raw     KITTI raw: image_02, velodyne, calib, oxts
+  packed        any reader's frames packed into ArrayRecord shards (drivemvs_jax.data.pack)
 """
 
 from __future__ import annotations
@@ -63,6 +64,11 @@ def _kitti_raw(cfg, split):
   return kitti_raw.read_kitti_raw(cfg.root, tuple(cfg.scenes))
 
 
+def _packed(cfg, split):
+  from drivemvs_jax.data.sources import packed  # pylint: disable=g-import-not-at-top
+  return packed.read_packed(cfg.root, split, tuple(cfg.scenes))
+
+
 READERS: dict[str, Callable[..., list[FrameSequence]]] = {
     "synthetic": _synthetic,
     "clip": _clip,
@@ -73,6 +79,7 @@ READERS: dict[str, Callable[..., list[FrameSequence]]] = {
     "tartanground": _tartan("tartanground"),
     "mvssynth": _mvssynth,
     "kitti_raw": _kitti_raw,
+    "packed": _packed,  # root: a `python -m drivemvs_jax.data.pack` folder
 }
 
 
