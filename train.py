@@ -1,48 +1,7 @@
-"""Trains DriveMVS: `python train.py --config configs/tiny.py --workdir runs/tiny`.
+"""`python train.py --config configs/tiny.py --workdir runs/tiny`: drivemvs_jax/train_main.py
+(installed as `drivemvs-train`) run from a checkout."""
 
-Kept short on purpose: the loop is `drivemvs_jax.train.loop.train_and_evaluate`. Override any
-config field from the command line (`--config.train.num_steps=100`); running again with the
-same `--workdir` resumes from its latest checkpoint. Multi-host: the same command on every
-host, launched under SLURM / Open MPI / a TPU VM (`jax.distributed.initialize` detects it;
-`--config.distributed=auto|on|off`) or with JAX_COORDINATOR_ADDRESS, JAX_NUM_PROCESSES and
-JAX_PROCESS_ID set. A config field that does not exist, data that cannot be read, or a mesh /
-batch that does not fit the devices prints one line naming it (no traceback) and exits with
-status 2.
-"""
-
-import logging
-
-from absl import app
-from absl import flags
-from absl import logging as absl_logging
-from ml_collections import config_flags
-
-from drivemvs_jax import cli
-from drivemvs_jax.data import sources
-from drivemvs_jax.train import loop
-from drivemvs_jax.train import sharding
-
-_CONFIG = config_flags.DEFINE_config_file("config", None, "Experiment config file.",
-                                          lock_config=True)
-_WORKDIR = flags.DEFINE_string("workdir", None, "Output directory (checkpoints, metrics).")
-flags.mark_flags_as_required(["config", "workdir"])
-
-
-def main(argv):
-  if len(argv) > 1:
-    raise app.UsageError(f"unexpected arguments: {argv[1:]}")
-  # Our progress at INFO; library chatter (Orbax logs every save at INFO) at WARNING.
-  absl_logging.set_verbosity(absl_logging.WARNING)
-  logging.getLogger("drivemvs_jax").setLevel(logging.INFO)
-  try:
-    loop.train_and_evaluate(_CONFIG.value, _WORKDIR.value)
-  except (sources.DataError, sharding.LayoutError) as e:
-    # The user's data (or where the config looks for it; clip folders' ClipFormatError too),
-    # or a mesh / batch / cluster setting that does not fit the devices: the message names the
-    # file or the flag to set, a traceback would only bury it.
-    cli.usage_error("train.py", e)
-
+from drivemvs_jax import train_main
 
 if __name__ == "__main__":
-  # A misspelt `--config.a.b=v` fails inside absl's flag parsing, before main.
-  app.run(main, flags_parser=cli.config_flags_parser("train.py"))
+  train_main.run()

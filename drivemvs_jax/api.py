@@ -649,12 +649,15 @@ class DepthModel:
 
 
 def load(path: str | os.PathLike, step: int | None = None,
-         config: ml_collections.ConfigDict | None = None) -> DepthModel:
+         config: ml_collections.ConfigDict | None = None, *,
+         model_config: ml_collections.ConfigDict | None = None) -> DepthModel:
   """A `DepthModel` from a training run's workdir (its latest checkpoint, or `step`) or an
   exported weights folder (`python -m drivemvs_jax.convert --kind export`).
 
   `config` (optional) sets the data and evaluation sections (input size, T, N, range rules);
-  the model itself always comes from the folder's `config.json` (as `eval.py` does).
+  the model comes from the folder's `config.json` (as `eval.py` does), or is `model_config`
+  when given (the folder's model with settings the weights do not fix changed, e.g.
+  `dtype='bfloat16'`: what `predict --config.model.dtype=bfloat16` passes).
   """
   from drivemvs_jax import evaluate  # pylint: disable=g-import-not-at-top
   from drivemvs_jax.convert import export  # pylint: disable=g-import-not-at-top
@@ -670,7 +673,8 @@ def load(path: str | os.PathLike, step: int | None = None,
   run_config = (checkpoint.read_config(folder) if (folder / checkpoint.CONFIG_FILE).is_file()
                 else config)
   config = evaluate.with_defaults(config if config is not None else run_config)
-  model_config = evaluate.run_model_config(folder, config)
+  if model_config is None:
+    model_config = evaluate.run_model_config(folder, config)
   variables = evaluate.load_variables(folder, step)
   name = folder.resolve().name + (f"@{step}" if step is not None else "")
   return DepthModel(model_config, variables, config, name, folder, step)

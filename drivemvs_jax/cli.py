@@ -7,12 +7,23 @@ traceback; internal errors are left to raise with theirs. `config_flags_parser` 
 `AttributeError: "'nonexistent'"` for it while the flags are parsed, before `main` runs, so it
 cannot be caught there.
 
+The one config convention of every entry point with a config: `--config FILE.py[:arg]`
+(`get_config(arg)`) plus `--config.a.b=v` overrides, each value parsed as its field's type by
+ml_collections' `config_flags`. train.py and eval.py are absl programs and use `config_flags`
+directly; the argparse commands (predict, inspect, convert) load the file with
+`load_config_file` and apply the overrides with `split_overrides` + `apply_overrides`, which
+hand them to the same `config_flags` parser, so a value means the same everywhere and an
+unknown field is the same one line (`unknown_field_message`).
+
 Imports nothing heavy (no jax): the wrapper runs before the program's own work starts.
 """
 
 from __future__ import annotations
 
+import copy
 import difflib
+import importlib.util
+import os
 import re
 import sys
 from collections.abc import Mapping, Sequence
@@ -21,6 +32,17 @@ from typing import Any, Callable, NoReturn
 from absl import app
 from absl import flags
 import ml_collections
+from ml_collections import config_flags
+
+# Console scripts ([project.scripts] in pyproject.toml) are named drivemvs-*.
+CONSOLE_SCRIPT_PREFIX = "drivemvs-"
+
+
+def prog_name(module_prog: str) -> str:
+  """The name the user started the program by: the console script's (`drivemvs-predict`)
+  when run as one, else `module_prog` (`python -m drivemvs_jax.predict`, `train.py`)."""
+  name = os.path.basename(sys.argv[0]) if sys.argv and sys.argv[0] else ""
+  return name if name.startswith(CONSOLE_SCRIPT_PREFIX) else module_prog
 
 
 def one_line(message: object) -> str:
@@ -101,6 +123,19 @@ def unknown_override(argv: Sequence[str], name: str = "config") -> str | None:
   return None
 
 
+def absl_help_shows(doc: str | None, flag_names: Sequence[str],
+                    flag_values: flags.FlagValues = flags.FLAGS) -> None:
+  """Makes absl's `--help` show `doc` and the flags `flag_names` when the program's main
+  module is not the one that defines them (a console script, or train.py / eval.py wrapping
+  train_main / eval_main): absl prints the main module's docstring and the flags registered
+  for `sys.argv[0]`."""
+  main_module = sys.modules.get("__main__")
+  if main_module is not None:
+    main_module.__doc__ = doc
+  for flag_name in flag_names:
+    flag_values.register_flag_by_module(sys.argv[0], flag_values[flag_name])
+
+
 def config_flags_parser(prog: str, name: str = "config"
                         ) -> Callable[[list[str]], list[str]]:
   """A `flags_parser` for `app.run`: absl's own, except that an override of a missing config
@@ -116,3 +151,92 @@ def config_flags_parser(prog: str, name: str = "config"
       usage_error(prog, message)
 
   return parse
+
+
+# ------------------------------------------------------------------------------------------
+# --config FILE[:arg] and --config.a.b=v for argparse commands
+# ------------------------------------------------------------------------------------------
+
+
+class ConfigFileError(ValueError):
+  """A `--config` file that is no config file (it defines no `get_config`)."""
+
+
+def load_config_file(spec: str) -> ml_collections.ConfigDict:
+  """`path/to/config.py[:arg]` -> `get_config(arg)` (`get_config()` without an arg), as
+  ml_collections' `DEFINE_config_file` loads it for train.py and eval.py. A missing file is a
+  FileNotFoundError, one without `get_config` a ConfigFileError, both naming it; errors inside
+  the file keep their traceback."""
+  path, _, arg = str(spec).partition(":")
+  if not os.path.isfile(path):
+    raise FileNotFoundError(f"config file {path}: not found")
+  module_spec = importlib.util.spec_from_file_location("_drivemvs_config", path)
+  module = importlib.util.module_from_spec(module_spec)
+  module_spec.loader.exec_module(module)
+  if not hasattr(module, "get_config"):
+    raise ConfigFileError(f"config file {path}: defines no get_config()")
+  return module.get_config(arg) if arg else module.get_config()
+
+
+def split_overrides(argv: Sequence[str], name: str = "config"
+                    ) -> tuple[list[str], list[str]]:
+  """(the `--NAME.a.b=v`, `--NAME.a.b v` and boolean `--[no]NAME.a.b` overrides, the other
+  arguments) of argv, each in their order. A value given as the next argument is one that
+  does not start with '--'."""
+  pattern = re.compile(r"^--?(?:no)?%s\.[^=]+" % re.escape(name))
+  overrides, rest = [], []
+  i = 0
+  while i < len(argv):
+    arg = argv[i]
+    if pattern.match(arg):
+      overrides.append(arg)
+      if "=" not in arg and i + 1 < len(argv) and not argv[i + 1].startswith("--"):
+        overrides.append(argv[i + 1])
+        i += 1
+    else:
+      rest.append(arg)
+    i += 1
+  return overrides, rest
+
+
+def _lists_as_tuples(node: Any) -> Any:
+  if isinstance(node, Mapping):
+    return {key: _lists_as_tuples(value) for key, value in node.items()}
+  if isinstance(node, list):
+    return tuple(_lists_as_tuples(value) for value in node)
+  return node
+
+
+def json_config(config: ml_collections.ConfigDict) -> ml_collections.ConfigDict:
+  """A new config of one read from JSON (a run's config.json) whose lists are tuples again,
+  as the config files wrote them: ml_collections overrides tuple fields, not list ones (and a
+  ConfigDict keeps a field's type, so the config is rebuilt rather than assigned into)."""
+  return ml_collections.ConfigDict(_lists_as_tuples(config.to_dict()))
+
+
+def apply_overrides(config: ml_collections.ConfigDict, overrides: Sequence[str], prog: str,
+                    name: str = "config") -> ml_collections.ConfigDict:
+  """A copy of `config` with the `--NAME.a.b=v` overrides (`split_overrides`) applied by
+  ml_collections' `config_flags`, as train.py applies them: each value parsed as its field's
+  type (`--config.model.dtype=bfloat16`, `--config.data.image_hw='(96,128)'`), no new fields.
+  An override naming no field, or a value its field cannot take, ends the program with one
+  line `PROG: error: ...` (exit status 2)."""
+  config = copy.deepcopy(config)
+  if not overrides:
+    return config
+  argv = [prog] + list(overrides)
+  flag_values = flags.FlagValues()
+  try:
+    # The field flags are defined (and the file's types looked up) when the flag is.
+    config_flags.DEFINE_config_dict(name, config, flag_values=flag_values, lock_config=True,
+                                    sys_argv=argv)
+    flag_values(argv)
+  except (AttributeError, KeyError):
+    for path in _override_paths(argv, name):
+      message = unknown_field_message(config, path, name)
+      if message is not None:
+        usage_error(prog, message)
+    raise  # every field exists: not the user's misspelling, keep the traceback
+  except flags.Error as e:
+    usage_error(prog, e)
+  return flag_values[name].value

@@ -127,7 +127,6 @@ from __future__ import annotations
 
 import copy
 import dataclasses
-import importlib.util
 import json
 import logging
 import math
@@ -142,6 +141,7 @@ import numpy as np
 import tqdm
 
 from drivemvs_jax import batch as batch_lib
+from drivemvs_jax import cli
 from drivemvs_jax.data import depth_ranges
 from drivemvs_jax import metrics as metrics_lib
 from drivemvs_jax import visualize
@@ -497,16 +497,9 @@ def check_eval_config(config: ml_collections.ConfigDict | None) -> ml_collection
 
 
 def load_config_file(spec: str) -> ml_collections.ConfigDict:
-  """`path/to/config.py[:arg]` -> `get_config(arg)` (as ml_collections' config_flags)."""
-  path, _, arg = spec.partition(":")
-  if not os.path.isfile(path):
-    raise FileNotFoundError(f"config file {path}: not found")
-  module_spec = importlib.util.spec_from_file_location("_drivemvs_config", path)
-  module = importlib.util.module_from_spec(module_spec)
-  module_spec.loader.exec_module(module)
-  if not hasattr(module, "get_config"):
-    raise AttributeError(f"config file {path}: defines no get_config()")
-  return module.get_config(arg) if arg else module.get_config()
+  """`path/to/config.py[:arg]` -> `get_config(arg)`: `cli.load_config_file`, the loader every
+  command's `--config` shares."""
+  return cli.load_config_file(spec)
 
 
 # ------------------------------------------------------------------------------------------

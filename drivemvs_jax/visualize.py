@@ -10,7 +10,9 @@
 * A line plot drawn with OpenCV (matplotlib is not a dependency): AbsRel against beams /
   occlusion ratio for the robustness sweeps.
 * Exports: 16-bit depth PNGs in the KITTI convention (metres x 256, 0 = invalid), binary
-  little-endian PLY point clouds (float32 x y z, uint8 r g b) and their reader.
+  little-endian PLY point clouds (float32 x y z, uint8 r g b) and their reader, a voxel grid
+  that fuses the point clouds of many frames (`VoxelCloud`), and an mp4 writer (`VideoWriter`:
+  H.264 with the [video] extra, else OpenCV's mp4v).
 
 Images are RGB uint8 `[H,W,3]` unless a docstring says otherwise (OpenCV's BGR order appears
 only inside the writers).
@@ -18,9 +20,11 @@ only inside the writers).
 
 from __future__ import annotations
 
+import logging
 import os
 import pathlib
-from typing import Mapping, Sequence
+import warnings
+from typing import Any, Mapping, Sequence
 
 import cv2
 import numpy as np
@@ -31,6 +35,8 @@ VIS_ERROR_MAX = 0.25            # relative error at which the error colour satur
 KITTI_DEPTH_SCALE = 256.0       # uint16 depth PNG value per metre
 
 PathLike = str | os.PathLike
+
+_log = logging.getLogger(__name__)
 
 # Distinct line colours (RGB) for plots.
 _PALETTE = ((31, 119, 180), (255, 127, 14), (44, 160, 44), (214, 39, 40), (148, 103, 189),
@@ -317,7 +323,8 @@ def read_depth_png(path: PathLike, scale: float = KITTI_DEPTH_SCALE) -> np.ndarr
 
 def depth_to_points(depth: np.ndarray, K: np.ndarray, world_T_cam: np.ndarray | None = None,
                     image: np.ndarray | None = None, stride: int = 1,
-                    max_depth: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+                    max_depth: float | None = None, dtype: Any = np.float32
+                    ) -> tuple[np.ndarray, np.ndarray]:
   """Back-projects valid depth pixels (centres at +0.5) into the world frame.
 
   Args:
@@ -327,9 +334,10 @@ def depth_to_points(depth: np.ndarray, K: np.ndarray, world_T_cam: np.ndarray | 
     image: optional `[H,W,3]` colours (uint8 or float in [0,1]); grey without.
     stride: keep every `stride`-th row and column (subsampling).
     max_depth: optional cut (e.g. to drop sky at the far end of the depth range).
+    dtype: of xyz (computed in float64; float32 is what a PLY stores).
 
   Returns:
-    (xyz `[P,3]` float32, rgb `[P,3]` uint8), row-major over the kept pixels.
+    (xyz `[P,3]` dtype, rgb `[P,3]` uint8), row-major over the kept pixels.
   """
   depth = np.asarray(depth, np.float64)
   if depth.ndim != 2:
@@ -357,7 +365,7 @@ def depth_to_points(depth: np.ndarray, K: np.ndarray, world_T_cam: np.ndarray | 
     rgb = img[rows[r], cols[c]]
   else:
     rgb = np.full((z.size, 3), 200, np.uint8)
-  return pts.astype(np.float32), rgb.astype(np.uint8)
+  return pts.astype(dtype), rgb.astype(np.uint8)
 
 
 _PLY_DTYPE = np.dtype([("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("red", "u1"),
@@ -403,8 +411,187 @@ def read_ply(path: PathLike) -> tuple[np.ndarray, np.ndarray]:
   return xyz, rgb
 
 
+class VoxelCloud:
+  """Point clouds of many frames fused on a world-aligned voxel grid, one frame at a time.
+
+  A point p falls in voxel `floor(p / voxel)` (per axis: the cube [i v, (i + 1) v)); every
+  occupied voxel becomes one point, the mean position and the mean colour of the points in
+  it, whichever frames they came from. The grid is fixed to the world frame, so the same
+  surface seen from two frames lands in the same voxels instead of doubling. Memory grows
+  with the occupied voxels (per voxel: key, sums, count), not with the points added; a frame
+  costs a sort of its own points and a binary search into the occupied voxels.
+
+  The voxel indices are kept as one int64 per voxel, 21 bits per axis relative to the first
+  point's voxel, so the points may span 2^20 voxels (210 km at 0.2 m) either way from it.
+  """
+
+  _BITS = 21
+  _HALF = 1 << (_BITS - 1)
+
+  def __init__(self, voxel: float):
+    if not voxel > 0:
+      raise ValueError(f"voxel: expected a size > 0 metres, found {voxel}")
+    self.voxel = float(voxel)
+    self._origin: np.ndarray | None = None        # [3] voxel index of the first point
+    self._keys = np.zeros((0,), np.int64)         # [V] packed voxel indices, sorted
+    self._sums = np.zeros((0, 6), np.float64)     # [V,6] sums of x y z r g b
+    self._counts = np.zeros((0,), np.int64)       # [V] points per voxel
+
+  def __len__(self) -> int:
+    return int(self._keys.shape[0])
+
+  @property
+  def counts(self) -> np.ndarray:
+    """`[V]` int64: how many added points each occupied voxel holds (the order of `points`)."""
+    return self._counts.copy()
+
+  def _packed(self, index: np.ndarray) -> np.ndarray:
+    """`[P]` int64 of voxel indices `[P,3]`; ordered as the indices lexicographically."""
+    if self._origin is None:
+      self._origin = index[0].copy()
+    rel = index - self._origin + self._HALF
+    if rel.min() < 0 or rel.max() >= 1 << self._BITS:
+      raise ValueError(f"points span more than {self._HALF} voxels of {self.voxel} m from the "
+                       "first point; use a larger voxel")
+    return (rel[:, 0] << (2 * self._BITS)) | (rel[:, 1] << self._BITS) | rel[:, 2]
+
+  def add(self, xyz: np.ndarray, rgb: np.ndarray) -> None:
+    """Adds points xyz `[P,3]` (metres, world frame; float64 for exact voxel indices) with
+    colours rgb `[P,3]` uint8."""
+    xyz = np.asarray(xyz, np.float64).reshape(-1, 3)
+    rgb = np.asarray(rgb, np.float64).reshape(-1, 3)
+    if xyz.shape != rgb.shape:
+      raise ValueError(f"rgb: expected shape {xyz.shape}, found {rgb.shape}")
+    if not xyz.shape[0]:
+      return
+    keys, inverse = np.unique(self._packed(np.floor(xyz / self.voxel).astype(np.int64)),
+                              return_inverse=True)
+    inverse = inverse.reshape(-1)
+    values = np.concatenate([xyz, rgb], axis=1)
+    sums = np.stack([np.bincount(inverse, values[:, c], keys.size) for c in range(6)], axis=1)
+    counts = np.bincount(inverse, minlength=keys.size).astype(np.int64)
+    # Voxels already occupied take the sums; the others are inserted where they sort.
+    pos = np.searchsorted(self._keys, keys)
+    found = np.zeros(keys.size, bool)
+    inside = pos < self._keys.size
+    found[inside] = self._keys[pos[inside]] == keys[inside]
+    self._sums[pos[found]] += sums[found]
+    self._counts[pos[found]] += counts[found]
+    new = ~found
+    self._keys = np.insert(self._keys, pos[new], keys[new])
+    self._sums = np.insert(self._sums, pos[new], sums[new], axis=0)
+    self._counts = np.insert(self._counts, pos[new], counts[new])
+
+  def points(self) -> tuple[np.ndarray, np.ndarray]:
+    """(xyz `[V,3]` float32 voxel means, rgb `[V,3]` uint8 rounded mean colours), one row per
+    occupied voxel in lexicographic order of the voxel indices."""
+    mean = self._sums / np.maximum(self._counts, 1)[:, None]
+    return (mean[:, :3].astype(np.float32),
+            np.clip(np.round(mean[:, 3:]), 0, 255).astype(np.uint8))
+
+
+# ------------------------------------------------------------------------------------------
+# Video
+# ------------------------------------------------------------------------------------------
+
+H264 = "h264"
+MP4V = "mp4v"
+H264_HINT = 'pip install -e ".[video]" (imageio-ffmpeg) writes H.264 instead'
+
+
+def h264_backend():
+  """The `imageio_ffmpeg` module (the [video] extra: an ffmpeg with libx264), or None when
+  it is not installed."""
+  try:
+    import imageio_ffmpeg  # pylint: disable=g-import-not-at-top
+  except ImportError:
+    return None
+  return imageio_ffmpeg
+
+
+class VideoWriter:
+  """An mp4 of RGB uint8 frames `[H,W,3]`, all of one size, opened at the first frame.
+
+  H.264 (libx264, yuv420p, CRF 18: plays in browsers and every player) through imageio-ffmpeg
+  when it is installed (the [video] extra); its 4:2:0 chroma needs an even size, so a frame of
+  odd height or width gets one black row or column at the bottom or right. Otherwise OpenCV's
+  MPEG-4 Part 2 (`mp4v`, which many browsers do not play), with one warning saying how to get
+  H.264. `codec` is 'h264' or 'mp4v' once a frame is written; None before, or when OpenCV
+  cannot write mp4 here (then nothing is written, with a warning).
+  """
+
+  def __init__(self, path: PathLike, fps: float):
+    self.path = pathlib.Path(path)
+    self.fps = float(fps)
+    self.codec: str | None = None
+    self.frames = 0
+    self._h264 = None     # the imageio-ffmpeg frame generator
+    self._cv2 = None      # the cv2.VideoWriter
+    self._failed = False
+
+  def _open(self, hw: tuple[int, int]) -> None:
+    backend = h264_backend()
+    self.path.parent.mkdir(parents=True, exist_ok=True)
+    if backend is not None:
+      height, width = hw[0] + hw[0] % 2, hw[1] + hw[1] % 2
+      self._h264 = backend.write_frames(
+          str(self.path), (width, height), fps=self.fps, codec="libx264",
+          pix_fmt_in="rgb24", pix_fmt_out="yuv420p", quality=None, macro_block_size=1,
+          ffmpeg_log_level="error", output_params=["-crf", "18"])
+      with warnings.catch_warnings():
+        # JAX warns on every fork; subprocess's fork is followed by exec in C (no Python runs
+        # in the child), so the deadlock it warns of cannot happen here.
+        warnings.filterwarnings("ignore", r"os\.fork\(\) was called", RuntimeWarning)
+        self._h264.send(None)  # starts ffmpeg
+      self.codec = H264
+      return
+    _log.warning("%s: imageio-ffmpeg is not installed, writing MPEG-4 Part 2 (mp4v) with "
+                 "OpenCV; %s", self.path, H264_HINT)
+    writer = cv2.VideoWriter(str(self.path), cv2.VideoWriter_fourcc(*MP4V), self.fps,
+                             (hw[1], hw[0]))
+    if not writer.isOpened():
+      _log.warning("%s: cv2.VideoWriter cannot write mp4 here; no video (%s)", self.path,
+                   H264_HINT)
+      self._failed = True
+      return
+    self._cv2 = writer
+    self.codec = MP4V
+
+  def write(self, rgb: np.ndarray) -> None:
+    """Appends one frame (RGB uint8 or float in [0, 1], `[H,W,3]`)."""
+    rgb = to_uint8_rgb(rgb)
+    if self._failed:
+      return
+    if self.codec is None:
+      self._open(rgb.shape[:2])
+      if self._failed:
+        return
+    if self._h264 is not None:
+      pad = ((0, rgb.shape[0] % 2), (0, rgb.shape[1] % 2), (0, 0))
+      self._h264.send(np.ascontiguousarray(np.pad(rgb, pad)))
+    else:
+      self._cv2.write(cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    self.frames += 1
+
+  def close(self) -> None:
+    """Finishes the file (waits for ffmpeg)."""
+    if self._h264 is not None:
+      self._h264.close()
+      self._h264 = None
+    if self._cv2 is not None:
+      self._cv2.release()
+      self._cv2 = None
+
+  def __enter__(self) -> "VideoWriter":
+    return self
+
+  def __exit__(self, *exc) -> None:
+    self.close()
+
+
 __all__ = [
-    "KITTI_DEPTH_SCALE", "VIS_DEPTH_RANGE", "VIS_ERROR_MAX", "colourise_depth",
+    "H264", "KITTI_DEPTH_SCALE", "MP4V", "VIS_DEPTH_RANGE", "VIS_ERROR_MAX", "VideoWriter",
+    "VoxelCloud", "colourise_depth",
     "colourise_error", "depth_colour_bar", "depth_to_png16", "depth_to_points",
     "depth_to_unit", "grid", "label", "line_plot", "prompt_overlay", "read_depth_png",
     "read_ply", "text_tile", "to_uint8_rgb", "write_depth_png", "write_ply", "write_rgb",

@@ -31,7 +31,8 @@ Kinds (see `convert/mvsanywhere.py`):
   configs/full.py, configs/release.py).
 Everything the file does not provide keeps the values of a fresh initialisation of the model
 (seed `--seed`). The model comes from `--config` (a `configs/*.py` whose `get_config()` has a
-`model` field; `FILE:arg` passes `arg`) or from `--variant`.
+`model` field; `FILE:arg` passes `arg`) or from `--variant`, with `--config.model.a.b=v`
+overrides (the config convention of every command: `drivemvs_jax/cli.py`).
 
 Output: `OUT/` is an `ocp.StandardCheckpointer` checkpoint of `{"params", "batch_stats"}`
 (`config.init_from = OUT` loads its params; batch_stats hold the matching encoder's BatchNorm
@@ -48,7 +49,6 @@ name, the ViT size and the weights' licence, which runs started from OUT inherit
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import json
 import pathlib
 import re
@@ -61,6 +61,7 @@ import ml_collections
 import numpy as np
 from flax.core import meta as flax_meta
 
+from drivemvs_jax import cli
 from drivemvs_jax.convert import common
 from drivemvs_jax.convert import export
 from drivemvs_jax.convert import mvsanywhere as convert_mvsa
@@ -78,23 +79,20 @@ VDA_HEADS = 8  # attention heads of every VDA motion module (REFERENCE §15.2)
 PROG = "python -m drivemvs_jax.convert"
 
 
-def load_model_config(config: str | None, variant: str | None) -> ml_collections.ConfigDict:
-  """The model config from a `configs/*.py` file (`PATH[:arg]`) or a variant name."""
+def load_model_config(config: str | None, variant: str | None, overrides: Sequence[str] = (),
+                      prog: str = PROG) -> ml_collections.ConfigDict:
+  """The model config from a `configs/*.py` file (`PATH[:arg]`) or a variant name, with
+  `--config.model.a.b=v` overrides (`cli.apply_overrides`)."""
   if config:
-    path, _, arg = config.partition(":")
-    path = pathlib.Path(path)
+    path = pathlib.Path(config.partition(":")[0])
     if not path.is_file():
       raise FileNotFoundError(f"--config: {path} does not exist")
-    spec = importlib.util.spec_from_file_location(f"_drivemvs_config_{path.stem}", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    if not hasattr(module, "get_config"):
-      raise ValueError(f"--config: {path} has no get_config()")
-    full = module.get_config(arg) if arg else module.get_config()
+    full = cli.load_config_file(config)  # ConfigFileError (a ValueError) without get_config
     if "model" not in full:
       raise ValueError(f"--config: {path}: get_config() has no 'model' field")
-    return full.model
-  return variants.model_config(variant or "full")
+  else:
+    full = ml_collections.ConfigDict({"model": variants.model_config(variant or "full")})
+  return cli.apply_overrides(full, overrides, prog).model
 
 
 def template_variables(model_config: ml_collections.ConfigDict, seed: int = 0,
@@ -253,8 +251,11 @@ def _report_text(report: Any) -> str:
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-  parser = argparse.ArgumentParser(prog=PROG,
-                                   description=__doc__.split("\n\n")[0])
+  prog = cli.prog_name(PROG)
+  overrides, argv = cli.split_overrides(sys.argv[1:] if argv is None else list(argv))
+  parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0],
+                                   epilog="--config.model.a.b=v overrides a field of the "
+                                          "model config")
   parser.add_argument("--kind", required=True, choices=KINDS + (EXPORT_KIND,))
   parser.add_argument("--input", help=".safetensors/.npz/.pth/.ckpt weights (every kind but "
                                       "export)")
@@ -288,7 +289,7 @@ def main(argv: Sequence[str] | None = None) -> int:
   if args.keep_proj_out and args.kind != "video_depth_anything":
     parser.error("--keep_proj_out: only for --kind video_depth_anything")
   variant = args.variant or DEFAULT_VARIANT.get(args.kind, "full")
-  model_config = load_model_config(args.config, variant)
+  model_config = load_model_config(args.config, variant, overrides, prog)
   state_dict = common.load_state_dict(args.input)
   variables, report = convert_state_dict(args.kind, state_dict, model_config, seed=args.seed,
                                          dinov2_targets=args.targets.split(","),
@@ -300,12 +301,15 @@ def main(argv: Sequence[str] | None = None) -> int:
   return 0
 
 
-if __name__ == "__main__":
+def run() -> None:
+  """The `drivemvs-convert` console script and `python -m drivemvs_jax.convert`."""
   try:
     sys.exit(main())
   except (FileNotFoundError, FileExistsError, KeyError, ValueError) as e:
     # The user's files or config (the messages name the file, key or tensor): one line, no
     # traceback, argparse's exit status.
-    print(f"{PROG}: error: {e.args[0] if isinstance(e, KeyError) and e.args else e}",
-          file=sys.stderr)
-    sys.exit(2)
+    cli.usage_error(cli.prog_name(PROG), e.args[0] if isinstance(e, KeyError) and e.args else e)
+
+
+if __name__ == "__main__":
+  run()

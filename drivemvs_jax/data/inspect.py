@@ -1,10 +1,11 @@
 """Look at what the model will see: pictures of a few batches and per-field statistics.
 
   python -m drivemvs_jax.data.inspect --config configs/tiny.py --split train --batches 2 \
-      --out /tmp/inspect
+      --out /tmp/inspect --config.data.image_hw='(96,128)'
 
 `--config` is a Python file with `get_config()` returning either a data config or a full
-config holding one under `.data`; `default` uses `default_data_config()`. Writes, for batch b,
+config holding one under `.data`; `default` uses `default_data_config()`. `--config.data.a.b=v`
+overrides a field (`--set a.b=v` is the same on the data section). Writes, for batch b,
 element i, frame t, view v: `b{b}_i{i}_t{t}_v{v}.png`, a row of [image | image with the prompt
 overlaid | depth (reference view only)], all with a turbo colour map in log depth. Nothing is
 written outside `--out`.
@@ -13,41 +14,41 @@ written outside `--out`.
 from __future__ import annotations
 
 import argparse
-import importlib.util
 import pathlib
 import sys
+from typing import Sequence
 
 import cv2
+import ml_collections
 import numpy as np
 
+from drivemvs_jax import cli
 from drivemvs_jax.data import config as config_lib
 from drivemvs_jax.data import pipeline
 
+PROG = "python -m drivemvs_jax.data.inspect"
 
-def load_data_config(path: str, overrides: list[str] = ()):
-  """The data config of a config file (or 'default'); `key=value` overrides (python literals)."""
+
+def load_data_config(path: str, overrides: Sequence[str] = (), sets: Sequence[str] = (),
+                     prog: str = PROG):
+  """The data config of a config file (or 'default'), after `--config.data.a.b=v` overrides
+  (`cli.apply_overrides`, as every command's) and `--set a.b=v` ones (the same, on the data
+  section: `--set image_hw='(64,96)'` is `--config.data.image_hw='(64,96)'`)."""
   if path == "default":
     cfg = config_lib.default_data_config()
   else:
-    spec = importlib.util.spec_from_file_location("_inspect_config", path)
-    if spec is None or not pathlib.Path(path).is_file():
+    if not pathlib.Path(path.partition(":")[0]).is_file():
       raise FileNotFoundError(f"--config {path}: no such file")
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    cfg = module.get_config()
-    cfg = cfg.data if "data" in cfg else cfg
-  import ast  # pylint: disable=g-import-not-at-top
-  for item in overrides:
-    key, value = item.split("=", 1)
-    node = cfg
-    *parents, leaf = key.split(".")
-    for p in parents:
-      node = node[p]
-    try:
-      node[leaf] = ast.literal_eval(value)
-    except (ValueError, SyntaxError):
-      node[leaf] = value
-  return cfg
+    cfg = cli.load_config_file(path)
+  # A file may return the data config itself: as the `data` section of a full one, so that
+  # the overrides are spelt as for every other command.
+  full = cfg if "data" in cfg else ml_collections.ConfigDict({"data": cfg})
+  for item in sets:
+    key, has_value, value = item.partition("=")
+    if not has_value:
+      cli.usage_error(prog, f"--set {item!r}: expected KEY=VALUE (a field of the data config)")
+    overrides = list(overrides) + [f"--config.data.{key}={value}"]
+  return cli.apply_overrides(full, overrides, prog).data
 
 
 def colorize_depth(depth: np.ndarray, d_min: float, d_max: float) -> np.ndarray:
@@ -90,16 +91,24 @@ def field_stats(batch: dict) -> list[str]:
 
 
 def main(argv: list[str] | None = None) -> int:
-  parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+  prog = cli.prog_name(PROG)
+  overrides, argv = cli.split_overrides(sys.argv[1:] if argv is None else list(argv))
+  parser = argparse.ArgumentParser(prog=prog, description=__doc__.split("\n\n")[0],
+                                   epilog="--config.data.a.b=v overrides a field of the "
+                                          "data config")
   parser.add_argument("--config", default="default")
   parser.add_argument("--split", default="train", choices=pipeline.SPLITS)
   parser.add_argument("--batches", type=int, default=1)
   parser.add_argument("--out", required=True)
   parser.add_argument("--seed", type=int, default=0)
   parser.add_argument("--set", action="append", default=[],
-                      help="override a data-config field, e.g. --set image_hw=(64,96)")
+                      help="override a data-config field, e.g. --set image_hw='(64,96)' "
+                           "(= --config.data.image_hw='(64,96)')")
   args = parser.parse_args(argv)
-  cfg = load_data_config(args.config, args.set)
+  try:
+    cfg = load_data_config(args.config, overrides, args.set, prog)
+  except (FileNotFoundError, cli.ConfigFileError) as e:
+    cli.usage_error(prog, e)
   out = pathlib.Path(args.out)
   out.mkdir(parents=True, exist_ok=True)
   it = pipeline.make_iterator(cfg, args.split, seed=args.seed)
@@ -122,5 +131,10 @@ def main(argv: list[str] | None = None) -> int:
   return 0
 
 
-if __name__ == "__main__":
+def run() -> None:
+  """The `drivemvs-inspect` console script and `python -m drivemvs_jax.data.inspect`."""
   sys.exit(main())
+
+
+if __name__ == "__main__":
+  run()

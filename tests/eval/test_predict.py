@@ -84,6 +84,34 @@ def test_predict_writes_png_npy_ply_matching_the_predictor(clip, tmp_path):
     np.testing.assert_allclose(cam[:, 2], sub[rows, cols], rtol=1e-5)
     np.testing.assert_array_equal(rgb, seq.image(f)[::2, ::2][rows, cols])
   assert (out / "vis" / "000000.png").is_file()
+  # depth.npz: the whole clip as the per-frame files, with the K and poses the points use.
+  npz = np.load(out / "depth.npz")
+  assert sorted(npz.files) == summary["npz_keys"] == ["K", "depth", "frame_index", "world_T_cam"]
+  assert npz["depth"].dtype == np.float32 and npz["depth"].shape == (ef.CLIP_FRAMES,) + ef.CLIP_HW
+  np.testing.assert_array_equal(npz["frame_index"], np.arange(ef.CLIP_FRAMES))
+  world_T_cam = np.linalg.inv(seq.cam_T_world.astype(np.float64))
+  np.testing.assert_array_equal(npz["K"], seq.K)
+  np.testing.assert_allclose(npz["world_T_cam"], world_T_cam, atol=1e-12)
+  frames_depth = np.stack([np.load(out / "depth" / f"{f:06d}.npy") for f in range(ef.CLIP_FRAMES)])
+  np.testing.assert_array_equal(npz["depth"], frames_depth)
+  assert not list(out.glob(".*.tmp.npy"))  # the memory-mapped temporaries are gone
+  # points_world.ply: every frame's stride-2 points in world coordinates, one mean point per
+  # occupied 0.2 m voxel, as a float64 reference computes them.
+  voxels = {}
+  for f in range(ef.CLIP_FRAMES):
+    sub = frames_depth[f][::2, ::2].astype(np.float64)
+    rows, cols = np.nonzero(sub > 0)
+    z = sub[rows, cols]
+    fx, fy, cx, cy = seq.K[f][0, 0], seq.K[f][1, 1], seq.K[f][0, 2], seq.K[f][1, 2]
+    cam = np.stack([(cols * 2 + 0.5 - cx) / fx * z, (rows * 2 + 0.5 - cy) / fy * z, z], -1)
+    world = cam @ world_T_cam[f][:3, :3].T + world_T_cam[f][:3, 3]
+    for key, point in zip(map(tuple, np.floor(world / 0.2).astype(np.int64)), world):
+      voxels.setdefault(key, []).append(point)
+  fused_xyz, _ = visualize.read_ply(out / "points_world.ply")
+  assert summary["fuse_voxel"] == 0.2 and summary["fused_points"] == len(voxels)
+  assert fused_xyz.shape[0] == len(voxels) < sum(map(len, voxels.values()))
+  reference = np.array([np.mean(voxels[k], axis=0) for k in sorted(voxels)])
+  np.testing.assert_allclose(fused_xyz, reference, rtol=1e-6, atol=1e-5)
   # The windows carried LiDAR prompts and a prompt-derived depth range.
   arrays = rec.calls[0][0]
   assert np.all(arrays["prompt"][0, :, 0].reshape(2, -1).max(-1) > 0)
@@ -118,8 +146,12 @@ def test_prompt_images_stand_in_for_lidar(clip, tmp_path):
 
 def test_mean_combination_is_the_geometric_mean_over_windows(clip, tmp_path):
   summary = predict.predict_clip(WindowConstant(), clip, tmp_path, None, stride=1,
-                                 combine="mean", ply=False, max_frames=5, progress=False)
+                                 combine="mean", fuse_voxel=0, max_frames=5, progress=False)
   assert summary["frames"] == 5 and summary["windows"] == 4
+  # fuse_voxel=0: the per-frame clouds only; depth.npz holds the frames that ran.
+  assert (tmp_path / "ply" / "000004.ply").is_file()
+  assert not (tmp_path / "points_world.ply").exists() and summary["fused_points"] == 0
+  assert np.load(tmp_path / "depth.npz")["depth"].shape == (5,) + ef.CLIP_HW
   # Frame f (1 <= f <= 3) is in windows f-1 and f: depths 2^(f-1), 2^f -> 2^(f-0.5).
   expected = [1.0, 2 ** 0.5, 2 ** 1.5, 2 ** 2.5, 8.0]
   for f, value in enumerate(expected):
@@ -145,6 +177,7 @@ def test_clip_without_lidar_and_other_model_size(clip, tmp_path):
   np.testing.assert_array_equal(depth[8:56], 7.0)  # the crop box rows 8..55
   assert not np.any(depth[:8]) and not np.any(depth[56:])
   assert summary["video"]
+  assert summary["video_codec"] == ("h264" if visualize.h264_backend() else "mp4v")
   # The video holds one frame per clip frame, each the vis picture (image | depth) of that
   # frame at its size; mp4v is lossy, so the pixels are compared on average. (cv2 reports
   # no frame count for this container: the frames are counted by reading them.)
@@ -195,6 +228,7 @@ def test_api_equals_the_predict_command(workdir, clip, tmp_path):
                        "--max_frames", str(FRAMES)]) == 0
   summary = json.loads((out / "predict.json").read_text())
   assert summary["model_hw"] == list(MODEL_HW) and summary["frames"] == FRAMES
+  assert summary["model_dtype"] == "float32"
   model = drivemvs_jax.load(workdir)
   assert isinstance(model, api.DepthModel) and tuple(model.config.data.image_hw) == MODEL_HW
   depth = model.predict_clip(**_clip_arrays(clip), combine="mean")
@@ -206,6 +240,12 @@ def test_api_equals_the_predict_command(workdir, clip, tmp_path):
   same, sky = model.predict_clip(**_clip_arrays(clip), combine="mean", return_sky=True)
   np.testing.assert_array_equal(same, depth)
   assert sky.shape == depth.shape and np.all((sky >= 0) & (sky <= 1)) and np.ptp(sky) > 0
+  # The command's depth.npz holds both, as the API gives them; --no_ply: no fused cloud.
+  npz = np.load(out / "depth.npz")
+  assert summary["npz_keys"] == sorted(npz.files) and "sky_prob" in npz.files
+  np.testing.assert_array_equal(npz["depth"], depth)
+  np.testing.assert_array_equal(npz["sky_prob"], sky)
+  assert not (out / "points_world.ply").exists() and not (out / "ply").exists()
   # The LiDAR prompts reach the network: without them the depth changes.
   bare = model.predict_clip(**_clip_arrays(clip), prompt_mode="none")
   assert np.abs(np.log(bare / depth)).mean() > 1e-4
@@ -278,3 +318,36 @@ def test_command_errors_are_one_line(clip, tmp_path, capsys):
     convert_main.main(["--kind", "export", "--input", "x.pth", "--out", str(tmp_path / "e")])
   assert "--kind export: give --workdir" in capsys.readouterr().err
   assert not (tmp_path / "out").exists() and not (tmp_path / "exp").exists()
+
+
+def test_config_overrides_reach_the_model_built_from_the_workdir(workdir):
+  # The run's config.json with --config.a.b=v applied: the model's dtype and the input size
+  # change, nothing else (the variables load; nothing is compiled).
+  overrides = ["--config.model.dtype=bfloat16", "--config.data.image_hw=(32,64)",
+               "--config.eval.devices", "1"]
+  model, config = predict.build_predictor(str(workdir), None, overrides=overrides)
+  assert model.model_config.dtype == "bfloat16" and config.model.dtype == "bfloat16"
+  assert tuple(model.config.data.image_hw) == (32, 64) and model.devices == 1
+  run = json.loads((workdir / "config.json").read_text())
+  changed = json.loads(model.model_config.to_json())
+  assert changed.pop("dtype") == "bfloat16" and run["model"].pop("dtype") == "float32"
+  assert changed == run["model"]
+  assert json.loads(predict.build_config(str(workdir)).model.to_json())["dtype"] == "float32"
+
+
+def test_unknown_config_override_is_one_line(clip, tmp_path, capsys):
+  with pytest.raises(SystemExit) as excinfo:
+    predict.main(["--baseline", "constant", "--clip", str(clip), "--out", str(tmp_path / "out"),
+                  "--config.foo=1"])
+  assert excinfo.value.code == 2
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1, err
+  assert err.startswith("python -m drivemvs_jax.predict: error: --config.foo: no such config "
+                        "field (config has no 'foo'; "), err
+  with pytest.raises(SystemExit) as excinfo:
+    predict.main(["--baseline", "constant", "--clip", str(clip), "--out", str(tmp_path / "out"),
+                  "--config.data.frames_per_clip=two"])
+  assert excinfo.value.code == 2
+  err = capsys.readouterr().err.strip()
+  assert len(err.splitlines()) == 1 and "--config.data.frames_per_clip=two" in err, err
+  assert not (tmp_path / "out").exists()

@@ -30,7 +30,7 @@ IMPORTERS = {
 
 def build_parser() -> tuple[argparse.ArgumentParser, dict[str, object]]:
   parser = argparse.ArgumentParser(
-      prog=PROG, description="Turns your data into a clip folder (images, intrinsics, poses, "
+      prog=cli.prog_name(PROG), description="Turns your data into a clip folder (images, intrinsics, poses, "
       "optional LiDAR or prompt depth images) that train.py, eval.py and predict read.")
   sub = parser.add_subparsers(dest="importer", required=True, metavar="IMPORTER")
   modules = {}
@@ -54,11 +54,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     seq = modules[args.importer].run(args)
   except (DataError, FileNotFoundError, NotADirectoryError, PermissionError) as e:
     # The message names the file and what was expected; a traceback would only bury it.
-    cli.usage_error(f"{PROG} {args.importer}", e)
+    cli.usage_error(f"{cli.prog_name(PROG)} {args.importer}", e)
   from drivemvs_jax.data import clip_folder  # pylint: disable=g-import-not-at-top
   print(clip_folder.summary_line(seq))
   return 0
 
 
-if __name__ == "__main__":
+def run() -> None:
+  """The `drivemvs-make-clip` console script and `python -m drivemvs_jax.data.make_clip`."""
   sys.exit(main())
+
+
+if __name__ == "__main__":
+  run()
