@@ -49,7 +49,6 @@ import dataclasses
 import functools
 import json
 import os
-import pathlib
 from typing import Any, Iterator, Mapping, Protocol, Sequence
 
 import ml_collections
@@ -58,6 +57,7 @@ import tqdm
 
 from drivemvs_jax import batch as batch_lib
 from drivemvs_jax import metrics as metrics_lib
+from drivemvs_jax import paths
 from drivemvs_jax.data import config as data_config_lib
 from drivemvs_jax.data import prompt_modes
 from drivemvs_jax.data import transforms
@@ -542,7 +542,7 @@ class DepthModel:
 
   def __init__(self, model_config: ml_collections.ConfigDict, variables: Mapping[str, Any],
                config: ml_collections.ConfigDict, name: str = "model",
-               path: pathlib.Path | None = None, step: int | None = None):
+               path: os.PathLike | None = None, step: int | None = None):
     from drivemvs_jax import evaluate  # pylint: disable=g-import-not-at-top
     self.model_config = model_config
     self.config = evaluate.with_defaults(config)
@@ -662,7 +662,7 @@ def load(path: str | os.PathLike, step: int | None = None,
   from drivemvs_jax import evaluate  # pylint: disable=g-import-not-at-top
   from drivemvs_jax.convert import export  # pylint: disable=g-import-not-at-top
   from drivemvs_jax.train import checkpoint  # pylint: disable=g-import-not-at-top
-  folder = pathlib.Path(path)
+  folder = paths.as_path(path)      # any epath: a run on gs://bucket/run loads too
   if not folder.is_dir():
     raise FileNotFoundError(f"load: {folder} is not a folder; expected a training run's workdir "
                             f"(config.json, checkpoints/) or an exported weights folder "
@@ -676,7 +676,7 @@ def load(path: str | os.PathLike, step: int | None = None,
   if model_config is None:
     model_config = evaluate.run_model_config(folder, config)
   variables = evaluate.load_variables(folder, step)
-  name = folder.resolve().name + (f"@{step}" if step is not None else "")
+  name = paths.display_name(path) + (f"@{step}" if step is not None else "")
   return DepthModel(model_config, variables, config, name, folder, step)
 
 

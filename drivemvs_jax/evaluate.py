@@ -144,6 +144,7 @@ from drivemvs_jax import batch as batch_lib
 from drivemvs_jax import cli
 from drivemvs_jax.data import depth_ranges
 from drivemvs_jax import metrics as metrics_lib
+from drivemvs_jax import paths
 from drivemvs_jax import visualize
 from drivemvs_jax.data import config as data_config_lib
 from drivemvs_jax.data import pipeline
@@ -340,7 +341,7 @@ def load_variables(workdir: str | os.PathLike, step: int | None = None):
   """Model variables of a training run (the latest checkpoint, or `step`) or of an exported
   weights folder (`python -m drivemvs_jax.convert --kind export`: model.safetensors +
   config.json; `step` then must be None or the exported step)."""
-  workdir = pathlib.Path(workdir)
+  workdir = paths.as_path(workdir)
   if not workdir.is_dir():
     raise FileNotFoundError(f"--workdir {workdir}: not a directory (expected a training run "
                             "or an exported weights folder)")
@@ -360,7 +361,7 @@ def run_model_config(workdir: str | os.PathLike, config: ml_collections.ConfigDi
   the evaluation).
   """
   from drivemvs_jax.train import checkpoint  # pylint: disable=g-import-not-at-top
-  path = pathlib.Path(workdir) / checkpoint.CONFIG_FILE
+  path = paths.as_path(workdir) / checkpoint.CONFIG_FILE
   if path.is_file():
     run_config = checkpoint.read_config(workdir)
     if not isinstance(run_config.get("model"), ml_collections.ConfigDict):
@@ -376,7 +377,7 @@ def build_model_predictor(workdir: str | os.PathLike, config: ml_collections.Con
                           step: int | None = None, name: str | None = None) -> ModelPredictor:
   """`ModelPredictor` of a run's model (`run_model_config`) with the variables of `workdir`
   (a training run or an exported weights folder, `load_variables`)."""
-  if not pathlib.Path(workdir).is_dir():
+  if not paths.as_path(workdir).is_dir():
     raise FileNotFoundError(f"--workdir {workdir}: not a directory (expected a training run "
                             "or an exported weights folder)")
   from drivemvs_jax.models import drivemvs  # pylint: disable=g-import-not-at-top
@@ -387,7 +388,7 @@ def build_model_predictor(workdir: str | os.PathLike, config: ml_collections.Con
   model = drivemvs.build_model(model_config)
   resolve_devices(eval_config(config).devices)  # a bad count fails before the variables load
   variables = load_variables(workdir, step)
-  name = name or pathlib.Path(workdir).resolve().name + (f"@{step}" if step is not None else "")
+  name = name or paths.display_name(workdir) + (f"@{step}" if step is not None else "")
   return ModelPredictor(model, variables, config, name=name)
 
 
@@ -968,7 +969,7 @@ def prepare_batch(arrays: Arrays, mode: str, setting: Setting, rule: str
 
 
 def evaluate_setting(predictors: Mapping[str, Predictor], setting: Setting,
-                     config: ml_collections.ConfigDict, out_dir: pathlib.Path,
+                     config: ml_collections.ConfigDict, out_dir: os.PathLike,
                      csv_acc: metrics_lib.MetricAccumulator, progress: bool = True
                      ) -> dict[str, dict[str, dict[str, Any]]]:
   """Runs every predictor over one setting in every prompt mode of `eval.prompt_mode`.
@@ -1134,7 +1135,7 @@ def run_evaluation(predictors: Mapping[str, Predictor], suites: Sequence[str],
   ecfg = check_eval_config(config)
   modes = prompt_modes.eval_modes(ecfg.prompt_mode)
   suites = list(suites) or list(ecfg.suites)
-  out = pathlib.Path(out_dir)
+  out = paths.as_path(out_dir)     # any epath: --out gs://bucket/eval works
   out.mkdir(parents=True, exist_ok=True)
   all_settings = {suite: suite_settings(suite, config) for suite in suites}  # fail early
   csv_acc = metrics_lib.MetricAccumulator()

@@ -36,6 +36,7 @@ Two TAEs, reported side by side under different keys:
 from __future__ import annotations
 
 import csv
+import io
 import math
 import os
 from typing import Any, Iterable, Mapping, Sequence
@@ -46,6 +47,7 @@ import numpy as np
 from scipy import ndimage
 
 from drivemvs_jax import conventions
+from drivemvs_jax import paths
 from drivemvs_jax.geometry import cameras
 
 Array = Any
@@ -723,7 +725,8 @@ class MetricAccumulator:
     return out
 
   def write_csv(self, path: str | os.PathLike):
-    """Writes one row per image. Columns: metadata keys (first-seen order), then metrics."""
+    """Writes one row per image (`path` any epath). Columns: metadata keys (first-seen order),
+    then metrics."""
     metric_cols = list(METRIC_NAMES) + ["valid_px"]
     if any("valid_px_np" in r for r in self._rows):
       metric_cols += list(NP_METRIC_NAMES) + ["valid_px_np"]
@@ -732,11 +735,13 @@ class MetricAccumulator:
       for k in r:
         if k not in metric_cols and k not in meta_cols:
           meta_cols.append(k)
-    with open(path, "w", newline="") as f:
-      writer = csv.DictWriter(f, fieldnames=meta_cols + metric_cols, restval="")
-      writer.writeheader()
-      for r in self._rows:
-        writer.writerow(r)
+    text = io.StringIO(newline="")
+    writer = csv.DictWriter(text, fieldnames=meta_cols + metric_cols, restval="")
+    writer.writeheader()
+    for r in self._rows:
+      writer.writerow(r)
+    # Bytes: the csv module's \r\n line ends as they are, on any epath (gs://...).
+    paths.as_path(path).write_bytes(text.getvalue().encode())
 
 
 def average_images(rows: Iterable[Mapping[str, float]]) -> dict[str, float]:

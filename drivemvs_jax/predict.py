@@ -88,6 +88,7 @@ import tqdm
 
 from drivemvs_jax import api
 from drivemvs_jax import cli
+from drivemvs_jax import paths
 from drivemvs_jax import visualize
 from drivemvs_jax.data import clip_folder
 from drivemvs_jax.data import config as data_config_lib
@@ -185,9 +186,9 @@ class _Writer:
     """Releases the video and removes the memory-mapped temporaries (also after a failure)."""
     if self.video is not None:
       self.video.close()
-    paths = [pathlib.Path(array.filename) for array in self.arrays.values()]
+    files = [pathlib.Path(array.filename) for array in self.arrays.values()]
     self.arrays = {}
-    for path in paths:
+    for path in files:
       path.unlink(missing_ok=True)
 
 
@@ -336,7 +337,7 @@ def build_config(workdir: str | None, config_path: str | None = None,
   from drivemvs_jax.train import checkpoint  # pylint: disable=g-import-not-at-top
   file_config = cli.load_config_file(config_path) if config_path else None
   run_config = None
-  if workdir and (pathlib.Path(workdir) / checkpoint.CONFIG_FILE).is_file():
+  if workdir and (paths.as_path(workdir) / checkpoint.CONFIG_FILE).is_file():
     run_config = cli.json_config(checkpoint.read_config(workdir))
   if workdir and file_config is None and run_config is None:
     return None

@@ -29,6 +29,8 @@ from typing import Any, Mapping, Sequence
 import cv2
 import numpy as np
 
+from drivemvs_jax import paths
+
 # Fixed colour scales (see the module docstring).
 VIS_DEPTH_RANGE = (1.0, 80.0)   # metres, inverse-depth scale of depth pictures
 VIS_ERROR_MAX = 0.25            # relative error at which the error colour saturates
@@ -191,12 +193,19 @@ def depth_colour_bar(width: int, depth_range: Sequence[float] = VIS_DEPTH_RANGE,
   return out
 
 
-def write_rgb(path: PathLike, rgb: np.ndarray) -> pathlib.Path:
-  """Writes an RGB uint8 image (PNG/JPEG by suffix); creates parent folders."""
-  path = pathlib.Path(path)
+def write_rgb(path: PathLike, rgb: np.ndarray) -> os.PathLike:
+  """Writes an RGB uint8 image (PNG/JPEG by suffix); creates parent folders.
+
+  `path` may be any `etils.epath` location (gs://...): the image is encoded in memory and
+  written as bytes. Returns the path (a pathlib.Path for a local one)."""
+  local = paths.is_local(path)
+  path = pathlib.Path(path) if local else paths.as_path(path)
   path.parent.mkdir(parents=True, exist_ok=True)
-  if not cv2.imwrite(str(path), cv2.cvtColor(to_uint8_rgb(rgb), cv2.COLOR_RGB2BGR)):
-    raise OSError(f"{path}: cv2.imwrite failed")
+  ok, encoded = cv2.imencode(path.suffix or ".png",
+                             cv2.cvtColor(to_uint8_rgb(rgb), cv2.COLOR_RGB2BGR))
+  if not ok:
+    raise OSError(f"{path}: cv2.imencode failed")
+  path.write_bytes(encoded.tobytes())
   return path
 
 

@@ -91,3 +91,39 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture(scope="session")
 def data_dir() -> pathlib.Path:
   return DATA_DIR
+
+
+@pytest.fixture(scope="session")
+def gcs_bucket():
+  """`gs://bucket` served by an in-memory GCS emulator on localhost (`gcp-storage-emulator`).
+
+  Both clients of a gs:// workdir are pointed at it by their documented endpoint variables:
+  epath -> fsspec's gcsfs (`STORAGE_EMULATOR_HOST`, anonymous) for our own files and Orbax's
+  metadata, TensorStore's gcs driver (`TENSORSTORE_GCS_HTTP_URL`, a fixed test token) for
+  Orbax's arrays. No network and no credentials (`NO_GCE_CHECK`: google-auth does not probe the
+  GCE metadata server). Skipped when the emulator is not installed (it is in the [test] extra).
+  """
+  server_lib = pytest.importorskip("gcp_storage_emulator.server")
+  from unittest import mock  # pylint: disable=g-import-not-at-top
+  from etils.epath import backend as epath_backend  # pylint: disable=g-import-not-at-top
+  import gcsfs  # pylint: disable=g-import-not-at-top
+
+  def forget_clients():
+    # epath and fsspec cache their GCS clients, which read the endpoint when built.
+    epath_backend.fsspec_backend._get_filesystem.cache_clear()  # pylint: disable=protected-access
+    gcsfs.GCSFileSystem.clear_instance_cache()
+
+  server = server_lib.create_server("127.0.0.1", 0, in_memory=True, default_bucket="bucket")
+  server.start()
+  host, port = server._api._httpd.server_address  # pylint: disable=protected-access
+  url = f"http://{host}:{port}"
+  env = {"STORAGE_EMULATOR_HOST": url, "TENSORSTORE_GCS_HTTP_URL": url,
+         "GOOGLE_AUTH_TOKEN_FOR_TESTING": "emulator", "NO_GCE_CHECK": "True",
+         "EPATH_USE_TF": "false"}
+  with mock.patch.dict(os.environ, env):
+    forget_clients()
+    try:
+      yield "gs://bucket"
+    finally:
+      forget_clients()
+      server.stop()

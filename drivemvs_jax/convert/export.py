@@ -30,11 +30,12 @@ from __future__ import annotations
 import datetime
 import json
 import os
-import pathlib
-import shutil
 from typing import Any, Mapping
 
 import numpy as np
+from etils import epath
+
+from drivemvs_jax import paths
 
 WEIGHTS_FILE = "model.safetensors"
 CONFIG_FILE = "config.json"
@@ -115,12 +116,12 @@ def _config_licence(config: Any, depth: int) -> dict[str, Any]:
   if not start:
     return dict(LICENCES["scratch"], source="scratch")
   what = "config.resume" if resume else "config.init_from"
-  licence = path_licence(pathlib.Path(start), depth + 1)
+  licence = path_licence(paths.as_path(start), depth + 1)
   return dict(licence, via=f"{what}={start}" + (f" <- {licence['via']}" if "via" in licence
                                                 else ""))
 
 
-def path_licence(path: pathlib.Path, depth: int = 0) -> dict[str, Any]:
+def path_licence(path: epath.Path, depth: int = 0) -> dict[str, Any]:
   """The licence of the weights at `path` (a converted folder, an export, a run, a file)."""
   if depth > 8:
     return dict(UNKNOWN, source=str(path))
@@ -159,14 +160,15 @@ def run_licence(config: Any) -> dict[str, Any]:
 
 
 def is_export_dir(path: str | os.PathLike) -> bool:
-  """Whether `path` is an exported weights folder (model.safetensors and config.json)."""
-  path = pathlib.Path(path)
+  """Whether `path` (any epath) is an exported weights folder (model.safetensors and
+  config.json)."""
+  path = paths.as_path(path)
   return (path / WEIGHTS_FILE).is_file() and (path / CONFIG_FILE).is_file()
 
 
-def init_weights_path(path: str | os.PathLike) -> pathlib.Path:
+def init_weights_path(path: str | os.PathLike) -> epath.Path:
   """What `config.init_from` reads: an export folder's model.safetensors, else `path` itself."""
-  path = pathlib.Path(path)
+  path = paths.as_path(path)
   return path / WEIGHTS_FILE if is_export_dir(path) else path
 
 
@@ -200,15 +202,17 @@ def unflatten_variables(flat: Mapping[str, np.ndarray]) -> dict[str, Any]:
 
 def read_metadata(path: str | os.PathLike) -> dict[str, str]:
   """The safetensors metadata of an export folder (format, step, workdir, licence)."""
-  from safetensors import safe_open  # pylint: disable=g-import-not-at-top
-  with safe_open(str(pathlib.Path(path) / WEIGHTS_FILE), framework="numpy") as f:
-    return dict(f.metadata() or {})
+  # The safetensors header (8-byte little-endian length, then JSON), read alone from any epath.
+  with (paths.as_path(path) / WEIGHTS_FILE).open("rb") as f:
+    size = int.from_bytes(f.read(8), "little")
+    header = json.loads(f.read(size))
+  return dict(header.get("__metadata__") or {})
 
 
 def load_variables(path: str | os.PathLike, step: int | None = None) -> dict[str, Any]:
   """The variables of an export folder; `step` must be None or the exported step."""
-  from safetensors.numpy import load_file  # pylint: disable=g-import-not-at-top
-  path = pathlib.Path(path)
+  from safetensors.numpy import load, load_file  # pylint: disable=g-import-not-at-top
+  path = paths.as_path(path)
   if not is_export_dir(path):
     raise FileNotFoundError(f"{path}: not an exported weights folder (expected {WEIGHTS_FILE} "
                             f"and {CONFIG_FILE})")
@@ -217,7 +221,9 @@ def load_variables(path: str | os.PathLike, step: int | None = None) -> dict[str
     if exported is None or int(exported) != int(step):
       raise FileNotFoundError(f"--step {step}: {path} is an exported weights folder of step "
                               f"{exported}; leave out --step")
-  return unflatten_variables(load_file(str(path / WEIGHTS_FILE)))
+  weights = path / WEIGHTS_FILE
+  return unflatten_variables(load_file(os.fspath(weights)) if paths.is_local(weights)
+                             else load(weights.read_bytes()))
 
 
 def _card(config: Mapping[str, Any], licence: Mapping[str, Any], step: int, workdir: str,
@@ -265,12 +271,13 @@ def _card(config: Mapping[str, Any], licence: Mapping[str, Any], step: int, work
 
 
 def export_run(workdir: str | os.PathLike, out_dir: str | os.PathLike,
-               step: int | None = None) -> pathlib.Path:
-  """Writes the export folder of a run's checkpoint (latest, or `step`) to a new `out_dir`."""
-  from safetensors.numpy import save_file  # pylint: disable=g-import-not-at-top
+               step: int | None = None) -> epath.Path:
+  """Writes the export folder of a run's checkpoint (latest, or `step`) to a new `out_dir`
+  (either may be any epath: gs://...)."""
+  from safetensors.numpy import save  # pylint: disable=g-import-not-at-top
   from drivemvs_jax.train import checkpoint  # pylint: disable=g-import-not-at-top
-  workdir = pathlib.Path(workdir)
-  out = pathlib.Path(out_dir).absolute()
+  workdir = paths.as_path(workdir)
+  out = paths.as_path(out_dir)
   if not workdir.is_dir():
     raise FileNotFoundError(f"--workdir {workdir}: not a folder (expected a training run)")
   if not (workdir / CONFIG_FILE).is_file():
@@ -284,17 +291,17 @@ def export_run(workdir: str | os.PathLike, out_dir: str | os.PathLike,
   config = checkpoint.read_config(workdir)
   licence = run_licence(config)
   flat = flatten_variables(variables)
-  metadata = {"format": FORMAT, "step": str(int(step)), "workdir": str(workdir.absolute()),
+  metadata = {"format": FORMAT, "step": str(int(step)), "workdir": str(workdir),
               "licence": json.dumps(licence),
               "exported": datetime.datetime.now(datetime.timezone.utc).isoformat()}
   out.mkdir(parents=True)
-  save_file(flat, str(out / WEIGHTS_FILE), metadata=metadata)
+  (out / WEIGHTS_FILE).write_bytes(save(flat, metadata=metadata))
   num_params = int(sum(v.size for v in flat.values()))
   raw = json.loads((workdir / CONFIG_FILE).read_text())
   (out / CARD_FILE).write_text(_card(raw, licence, int(step), str(workdir), len(flat),
                                      num_params))
   # config.json last: a folder left half-written by a crash is not taken for an export.
-  shutil.copyfile(workdir / CONFIG_FILE, out / CONFIG_FILE)
+  (out / CONFIG_FILE).write_bytes((workdir / CONFIG_FILE).read_bytes())
   return out
 
 

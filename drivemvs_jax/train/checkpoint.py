@@ -5,6 +5,7 @@
     W/checkpoints/<step>/data/         Grain iterator state (process_<i>-of-<n>.json)
     W/checkpoints/<step>/config/       the config as JSON
 
+Every path is an `etils.epath` path (`drivemvs_jax.paths.as_path`): W may be `gs://bucket/run`.
 Saves are asynchronous where Orbax supports it; `Checkpointer.wait()` before reading and
 before exit. A save killed mid-write leaves a `<step>.orbax-checkpoint-tmp` directory that
 restores ignore (and the next manager deletes: `cleanup_tmp_directories=True`), so the previous
@@ -22,10 +23,10 @@ Where a run starts (`resolve_init`, in this order):
 from __future__ import annotations
 
 import dataclasses
+import io
 import json
 import logging
 import os
-import pathlib
 import re
 from typing import Any, Mapping, Sequence
 
@@ -34,7 +35,9 @@ import jax
 import ml_collections
 import numpy as np
 import orbax.checkpoint as ocp
+from etils import epath
 
+from drivemvs_jax import paths
 from drivemvs_jax.train import optim
 
 PyTree = Any
@@ -69,20 +72,26 @@ def config_to_dict(config: Any) -> dict[str, Any]:
   return clean(config)
 
 
-def write_config(workdir: PathLike, config: Any) -> pathlib.Path:
-  """Writes `W/config.json` (process 0 only) and returns its path."""
-  path = pathlib.Path(workdir) / CONFIG_FILE
+def write_config(workdir: PathLike, config: Any) -> epath.Path:
+  """Writes `W/config.json` (process 0 only) and returns its path (any epath: gs://...)."""
+  path = paths.as_path(workdir) / CONFIG_FILE
   if jax.process_index() == 0:
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(".json.tmp")
-    tmp.write_text(json.dumps(config_to_dict(config), indent=2, sort_keys=True))
-    os.replace(tmp, path)
+    text = json.dumps(config_to_dict(config), indent=2, sort_keys=True)
+    if paths.is_local(path):
+      # Written whole then renamed: a reader never sees half a file. (An object store's write
+      # is atomic already.)
+      tmp = path.with_suffix(".json.tmp")
+      tmp.write_text(text)
+      os.replace(tmp, path)
+    else:
+      path.write_text(text)
   return path
 
 
 def read_config(workdir: PathLike) -> ml_collections.ConfigDict:
   """`W/config.json` as a ConfigDict."""
-  path = pathlib.Path(workdir) / CONFIG_FILE
+  path = paths.as_path(workdir) / CONFIG_FILE
   if not path.exists():
     raise FileNotFoundError(f"{path}: no config.json in the workdir")
   try:
@@ -129,7 +138,7 @@ class Checkpointer:
 
   def __init__(self, directory: PathLike, *, keep: int | None = 3, save_every: int = 1,
                async_save: bool = True):
-    self.directory = pathlib.Path(directory).absolute()
+    self.directory = paths.as_path(directory)
     options = ocp.CheckpointManagerOptions(
         max_to_keep=keep, save_interval_steps=max(int(save_every), 1), create=True,
         enable_async_checkpointing=async_save, cleanup_tmp_directories=True)
@@ -224,24 +233,24 @@ class InitSource:
   step: the checkpoint step (workdir / resume), else None.
   """
   kind: str
-  directory: pathlib.Path | None = None
+  directory: epath.Path | None = None
   step: int | None = None
 
 
-def _is_step_dir(path: pathlib.Path) -> bool:
+def _is_step_dir(path: epath.Path) -> bool:
   return path.is_dir() and path.name.isdigit() and (path / "state").is_dir()
 
 
-def _latest_committed_step(root: pathlib.Path) -> int | None:
+def _latest_committed_step(root: epath.Path) -> int | None:
   if not root.is_dir():
     return None
   steps = [int(p.name) for p in root.iterdir() if _is_step_dir(p)]
   return max(steps) if steps else None
 
 
-def checkpoint_location(path: PathLike) -> tuple[pathlib.Path, int]:
+def checkpoint_location(path: PathLike) -> tuple[epath.Path, int]:
   """(manager root, step) of a checkpoint root, a workdir, or one step directory."""
-  path = pathlib.Path(path).absolute()
+  path = paths.as_path(path)
   if _is_step_dir(path):
     return path.parent, int(path.name)
   for root in (path, path / CHECKPOINT_SUBDIR):
@@ -256,7 +265,7 @@ def checkpoint_location(path: PathLike) -> tuple[pathlib.Path, int]:
 def resolve_init(workdir: PathLike, config: Any) -> InitSource:
   """The start of a run, by precedence: workdir checkpoint, `config.resume`,
   `config.init_from`, scratch (see the module docstring)."""
-  root = pathlib.Path(workdir).absolute() / CHECKPOINT_SUBDIR
+  root = paths.as_path(workdir) / CHECKPOINT_SUBDIR
   step = _latest_committed_step(root)
   if step is not None:
     return InitSource("workdir", root, step)
@@ -266,7 +275,7 @@ def resolve_init(workdir: PathLike, config: Any) -> InitSource:
     return InitSource("resume", r_root, r_step)
   init_from = str(config.get("init_from", "") or "")
   if init_from:
-    path = pathlib.Path(init_from).absolute()
+    path = paths.as_path(init_from)
     if not path.exists():
       raise FileNotFoundError(f"config.init_from: {path} does not exist")
     return InitSource("init_from", path, None)
@@ -298,7 +307,7 @@ def read_params_file(path: PathLike, collection: str = "params") -> dict[str, np
   files may use '/' or '.' as separator; keys are `<collection>/...`, and unprefixed keys
   count as params. A collection the file lacks reads as {}.
   """
-  path = pathlib.Path(path)
+  path = paths.as_path(path)
   prefix = f"{collection}/"
   if path.is_file():
     out = {}
@@ -314,30 +323,31 @@ def read_params_file(path: PathLike, collection: str = "params") -> dict[str, np
   return {k: np.asarray(v) for k, v in _flatten(found).items()}
 
 
-def _read_flat_file(path: pathlib.Path) -> dict[str, np.ndarray]:
+def _read_flat_file(path: epath.Path) -> dict[str, np.ndarray]:
   """{'/'-joined key: array} of a `.npz` / `.safetensors` file ('.' separators become '/')."""
   if path.suffix == ".npz":
-    with np.load(path, allow_pickle=False) as z:
+    # Read whole (any epath); np.load needs a seekable file.
+    with np.load(io.BytesIO(path.read_bytes()), allow_pickle=False) as z:
       flat = {k: np.asarray(z[k]) for k in z.files}
   elif path.suffix == ".safetensors":
-    from safetensors.numpy import load_file  # pylint: disable=g-import-not-at-top
-    flat = dict(load_file(str(path)))
+    from safetensors.numpy import load, load_file  # pylint: disable=g-import-not-at-top
+    flat = dict(load_file(os.fspath(path)) if paths.is_local(path) else load(path.read_bytes()))
   else:
     raise ValueError(f"config.init_from: {path}: unsupported file '{path.suffix}'; expected "
                      ".npz, .safetensors or an Orbax checkpoint directory")
   return {(k.replace(".", "/") if "/" not in k else k): v for k, v in flat.items()}
 
 
-def _restore_tree(path: pathlib.Path) -> Any:
+def _restore_tree(path: epath.Path) -> Any:
   """The saved tree of an Orbax step / checkpoint root / workdir (its `state`) or directory."""
   try:
     root, step = checkpoint_location(path)
     return _restore_numpy(root / str(step) / "state")
   except FileNotFoundError:
-    return _restore_numpy(path.absolute())
+    return _restore_numpy(path)
 
 
-def _restore_numpy(directory: pathlib.Path) -> Any:
+def _restore_numpy(directory: epath.Path) -> Any:
   """A saved pytree as host numpy arrays (no devices or shardings involved, any topology)."""
   ckptr = ocp.PyTreeCheckpointer()
   meta = ckptr.metadata(directory)
@@ -426,7 +436,7 @@ def restore_variables(workdir: PathLike, step: int | None = None) -> dict[str, A
   For evaluation and prediction: restores the `state` item of `W/checkpoints/<step>` (default
   the latest committed step) without a target, so no model or mesh is needed.
   """
-  root = pathlib.Path(workdir) / CHECKPOINT_SUBDIR
+  root = paths.as_path(workdir) / CHECKPOINT_SUBDIR
   if not root.is_dir():
     raise FileNotFoundError(f"{root}: no checkpoints (expected a training run's workdir)")
   checkpointer = Checkpointer(root, keep=None, async_save=False)

@@ -14,6 +14,12 @@ batch checks -> data -> model, optimizer, shardings and train step (`builder.bui
 Running again in the same workdir resumes from its latest checkpoint exactly: the same batches,
 the same per-step keys (`fold_in(state.rng, step)`), the same losses.
 
+W may be any `etils.epath` location (`--workdir gs://bucket/run`): config, metrics, pictures and
+checkpoints are written there directly (metrics.jsonl is rewritten whole on each write, object
+stores cannot append); TensorBoard events and profiler traces are written to a local temporary
+folder and copied to W/tensorboard (at most once a minute, and at the end) and W/profile (when
+the trace stops), since tensorboardX and jax.profiler write local files only.
+
 Preemption. A SIGTERM (what schedulers send before they evict a job) stops the loop after the
 step it interrupts: that step is checkpointed (train state + data iterator state, as a
 periodic save), the save is waited for until Orbax has committed it, one line is logged and
@@ -54,7 +60,7 @@ from __future__ import annotations
 import copy
 import json
 import logging
-import pathlib
+import os
 import signal
 import threading
 import time
@@ -67,6 +73,7 @@ import numpy as np
 
 from drivemvs_jax import batch as batch_lib
 from drivemvs_jax import data as data_lib
+from drivemvs_jax import paths
 from drivemvs_jax import visualize
 from drivemvs_jax.train import builder
 from drivemvs_jax.train import checkpoint as ckpt_lib
@@ -80,6 +87,7 @@ EVAL_METRICS = ("mae", "abs_rel", "tau")
 PROFILE_SUBDIR = "profile"
 TENSORBOARD_SUBDIR = "tensorboard"
 TENSORBOARD_INSTALL = "pip install 'drivemvs_jax[tensorboard]'"
+PathLike = str | os.PathLike
 
 
 class NonFiniteError(FloatingPointError):
@@ -155,10 +163,13 @@ class _MetricWriter:
   eval pictures as images.
   """
 
-  def __init__(self, workdir: pathlib.Path, tensorboard: Any, config: Any = None):
+  def __init__(self, workdir: PathLike, tensorboard: Any, config: Any = None):
     self.active = jax.process_index() == 0
+    workdir = paths.as_path(workdir)
     self.path = workdir / "metrics.jsonl"
+    self._jsonl = paths.TextAppender(self.path)
     self.tb = None
+    self._tb_dir = None       # a MirroredDir: tensorboardX writes local files only
     mode = resolve_tensorboard(tensorboard)
     if not self.active or mode == "off":
       return
@@ -171,7 +182,8 @@ class _MetricWriter:
       else:
         _log.info("TensorBoard off: tensorboardX is not installed (%s)", TENSORBOARD_INSTALL)
       return
-    self.tb = SummaryWriter(str(workdir / TENSORBOARD_SUBDIR))
+    self._tb_dir = paths.MirroredDir(workdir / TENSORBOARD_SUBDIR)
+    self.tb = SummaryWriter(str(self._tb_dir.local))
     if config is not None:
       # Markdown: an indented block renders verbatim.
       text = json.dumps(ckpt_lib.config_to_dict(config), indent=2, sort_keys=True)
@@ -182,37 +194,44 @@ class _MetricWriter:
     if not self.active:
       return
     row = {"step": int(step), **extra, **{k: float(v) for k, v in values.items()}}
-    with self.path.open("a") as f:
-      f.write(json.dumps(row) + "\n")
+    self._jsonl.append(json.dumps(row) + "\n")
     if self.tb is not None:
       for k, v in values.items():
         self.tb.add_scalar(k if "/" in k else f"train/{k}", float(v), int(step))
+      self._sync_tensorboard()
 
-  def images(self, step: int, paths: list[pathlib.Path]):
+  def _sync_tensorboard(self):
+    if self._tb_dir.remote:
+      self.tb.flush()
+      self._tb_dir.sync()          # a copy at most once a minute
+
+  def images(self, step: int, pictures: list[PathLike]):
     """PNG files (the eval pictures) as images `eval/picture_<i>`."""
     if self.tb is None:
       return
     # The PNG bytes as they are (tensorboardX's add_image would re-encode them with Pillow).
     from tensorboardX.proto.summary_pb2 import Summary  # pylint: disable=g-import-not-at-top
     values = []
-    for i, path in enumerate(paths):
-      png = pathlib.Path(path).read_bytes()
+    for i, path in enumerate(pictures):
+      png = paths.as_path(path).read_bytes()
       h, w, c = cv2.imdecode(np.frombuffer(png, np.uint8), cv2.IMREAD_COLOR).shape
       values.append(Summary.Value(tag=f"eval/picture_{i}", image=Summary.Image(
           height=h, width=w, colorspace=c, encoded_image_string=png)))
     self.tb.file_writer.add_summary(Summary(value=values), int(step))
+    self._sync_tensorboard()
 
   def close(self):
     if self.tb is not None:
       self.tb.close()
       self.tb = None
+      self._tb_dir.close()         # the last copy (remote workdir)
 
 
-def _write_pictures(workdir: pathlib.Path, step: int, arrays: Mapping[str, np.ndarray],
-                    pred: np.ndarray, num: int) -> list[pathlib.Path]:
-  """image | GT | prediction | error of frame 0 of the first `num` clips."""
-  paths = []
-  out_dir = workdir / "pictures"
+def _write_pictures(workdir: PathLike, step: int, arrays: Mapping[str, np.ndarray],
+                    pred: np.ndarray, num: int) -> list[os.PathLike]:
+  """image | GT | prediction | error of frame 0 of the first `num` clips (W any epath)."""
+  written = []
+  out_dir = paths.as_path(workdir) / "pictures"
   out_dir.mkdir(parents=True, exist_ok=True)
   for i in range(min(num, pred.shape[0])):
     image = visualize.to_uint8_rgb(arrays[batch_lib.IMAGES][i, 0, 0])
@@ -221,9 +240,9 @@ def _write_pictures(workdir: pathlib.Path, step: int, arrays: Mapping[str, np.nd
            visualize.label(visualize.colourise_depth(gt), "GT"),
            visualize.label(visualize.colourise_depth(pred[i, 0]), "prediction"),
            visualize.label(visualize.colourise_error(pred[i, 0], gt), "error")]
-    paths.append(visualize.write_rgb(out_dir / f"step_{step:06d}_{i}.png",
-                                     visualize.grid([row])))
-  return paths
+    written.append(visualize.write_rgb(out_dir / f"step_{step:06d}_{i}.png",
+                                       visualize.grid([row])))
+  return written
 
 
 class StepProfiler:
@@ -231,7 +250,8 @@ class StepProfiler:
 
   Steps are numbered as the log numbers them (the first is 1). Every step runs inside
   `StepTraceAnnotation("train", step_num=step)` (cheap when no trace is running), which the
-  profile viewers use to split the trace into steps. `active=False` (processes other than 0)
+  profile viewers use to split the trace into steps. A remote `log_dir` (gs://...) is traced
+  into a local temporary folder, copied there when the trace stops. `active=False` (processes other than 0)
   or count 0: annotations only. A run that resumes inside the window traces its remainder.
 
     profiler = StepProfiler(workdir / "profile", 10, 5)
@@ -242,9 +262,10 @@ class StepProfiler:
     profiler.stop()                     # at exit (a no-op unless a trace is still running)
   """
 
-  def __init__(self, log_dir: str | pathlib.Path, start: int, count: int, *,
+  def __init__(self, log_dir: PathLike, start: int, count: int, *,
                active: bool = True):
-    self.log_dir = pathlib.Path(log_dir)
+    self.log_dir = paths.as_path(log_dir)
+    self._trace_dir = None    # a MirroredDir: jax.profiler writes local files only
     self.start, self.end = int(start), int(start) + int(count)
     self.enabled = bool(active) and count > 0
     self.tracing = False
@@ -253,8 +274,9 @@ class StepProfiler:
   def step(self, step: int):
     """The context of running step `step` (starts the trace at the window's first step)."""
     if self.enabled and not self.tracing and self.start <= step < self.end:
-      self.log_dir.mkdir(parents=True, exist_ok=True)
-      jax.profiler.start_trace(str(self.log_dir))
+      self._trace_dir = paths.MirroredDir(self.log_dir)
+      self._trace_dir.local.mkdir(parents=True, exist_ok=True)
+      jax.profiler.start_trace(str(self._trace_dir.local))
       self.tracing = True
     if self.tracing:
       self.traced.append(int(step))
@@ -274,6 +296,7 @@ class StepProfiler:
         jax.block_until_ready(outputs)
     finally:
       jax.profiler.stop_trace()
+      self._trace_dir.close()  # a remote log_dir: the copy
       self.tracing = False
       self.enabled = False     # one trace per run
     _log.info("profile of steps %d-%d written to %s", self.traced[0], self.traced[-1],
@@ -355,11 +378,13 @@ class _Preemption:
     return bool(np.any(np.asarray(flags)))
 
 
-def train_and_evaluate(config: ml_collections.ConfigDict, workdir: str | pathlib.Path
+def train_and_evaluate(config: ml_collections.ConfigDict, workdir: PathLike
                        ) -> state_lib.TrainState:
-  """Trains (resuming from the workdir if it holds a checkpoint) and evaluates periodically."""
+  """Trains (resuming from the workdir if it holds a checkpoint) and evaluates periodically.
+
+  `workdir`: a local folder or any `etils.epath` location (gs://bucket/run)."""
   tcfg = config.train
-  workdir = pathlib.Path(workdir).absolute()
+  workdir = paths.as_path(workdir)
   # The train.* values the loop interprets: a mistake is reported before anything is written.
   resolve_tensorboard(tcfg.get("tensorboard", "auto"))
   profile_steps = resolve_profile_steps(tcfg.get("profile_steps", (0, 0)))

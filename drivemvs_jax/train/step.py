@@ -17,6 +17,13 @@ Differences from one big batch, by construction: BatchNorm statistics are comput
 micro-batch and updated k times; losses whose normaliser spans the batch (a mean over all valid
 pixels of the batch) become means of per-micro-batch means; the dropout key of micro-batch m is
 `fold_in(key, m)`. The loss terms reported are the micro-batches' means.
+Precision (`config.model.dtype`): parameters, optimiser state and BatchNorm statistics are
+always float32; 'bfloat16' makes the model compute in bfloat16 (activations, matmuls and
+convolutions: Flax casts each float32 parameter to the compute dtype where it is used). The
+model's outputs are upcast to float32 before the loss (`float32_outputs`), so the loss, its terms
+and the reductions over pixels are float32, and the gradients of the float32 parameters arrive in
+float32 (a cotangent has its primal's dtype) for the optimiser.
+
 Metrics: every loss term, `l2_grads` (global gradient norm before clipping), `l2_params`,
 `l2_updates`, `lr/<group>` for every parameter group, and `finite` (1 when the loss and every
 term and the gradient norm are finite; the loop stops on 0 and names the offending terms).
@@ -41,8 +48,19 @@ LossFn = Callable[[PyTree, PyTree, Mapping[str, jax.Array], jax.Array],
                   tuple[jax.Array, tuple[dict[str, jax.Array], PyTree]]]
 
 
+def float32_outputs(outputs: PyTree) -> PyTree:
+  """`outputs` with every floating-point array in float32 (others as they are): the loss of a
+  bfloat16 model is computed from float32 predictions (bfloat16 keeps ~3 significant digits,
+  too few for a mean over a few hundred thousand pixels)."""
+  def up(x):
+    x = jnp.asarray(x)
+    return x.astype(jnp.float32) if jnp.issubdtype(x.dtype, jnp.floating) else x
+  return jax.tree.map(up, outputs)
+
+
 def model_loss_fn(model, loss_cfg) -> LossFn:
-  """DriveMVS forward in training mode + `losses.total_loss`, BatchNorm stats updated."""
+  """DriveMVS forward in training mode + `losses.total_loss` on float32 outputs, BatchNorm
+  stats updated."""
 
   def loss_fn(params, batch_stats, batch, rng):
     variables = {"params": params}
@@ -52,7 +70,7 @@ def model_loss_fn(model, loss_cfg) -> LossFn:
       mutable = ["batch_stats"]
     outputs, updates = model.apply(variables, batch, train=True, rngs={"dropout": rng},
                                    mutable=mutable)
-    loss, terms = losses_lib.total_loss(outputs, batch, loss_cfg)
+    loss, terms = losses_lib.total_loss(float32_outputs(outputs), batch, loss_cfg)
     return loss, (terms, updates.get("batch_stats", batch_stats))
 
   return loss_fn

@@ -142,6 +142,27 @@ def test_run_evaluation_writes_metrics_csv_pictures(config, tmp_path):
   assert "| clips | oracle |" in (tmp_path / "metrics.md").read_text()
 
 
+def test_run_evaluation_writes_to_gcs(config, gcs_bucket, tmp_path, monkeypatch):
+  """`--out gs://...` (the in-memory GCS emulator of `gcs_bucket`): metrics.json, frames.csv,
+  metrics.md and the pictures land on the bucket, nothing locally."""
+  from etils import epath  # pylint: disable=g-import-not-at-top
+  monkeypatch.chdir(tmp_path)
+  cfg = evaluate.with_defaults(config)
+  cfg.eval.max_frames = 2
+  cfg.eval.num_pictures = 1
+  out = epath.Path(f"{gcs_bucket}/eval_out")
+  res = evaluate.run_evaluation({"c": baselines.ConstantPredictor(10.0)}, ["clips"], cfg,
+                                str(out), progress=False, print_table=False)
+  assert json.loads((out / "metrics.json").read_text()) == json.loads(json.dumps(res))
+  rows = list(csv.DictReader((out / "frames.csv").read_text().splitlines()))
+  assert len(rows) == res["clips"]["frames"] and rows[0]["predictor"] == "c"
+  assert "| clips |" in (out / "metrics.md").read_text()
+  pics = list((out / "pictures" / "clips").iterdir())
+  assert len(pics) == 1 and cv2.imdecode(np.frombuffer(pics[0].read_bytes(), np.uint8),
+                                         cv2.IMREAD_COLOR).shape[0] > ef.CLIP_HW[0]
+  assert not any(tmp_path.iterdir())
+
+
 def test_single_predictor_nesting_and_max_frames(config, tmp_path):
   cfg = evaluate.with_defaults(config)
   cfg.eval.max_frames = 3  # rounded up to whole batches of 2 clips x 2 frames

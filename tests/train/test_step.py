@@ -89,3 +89,48 @@ def test_micro_batches_must_divide_the_batch():
                           process_count=1, grad_accum_steps=0)
   assert sharding.check_layout({"data": 2, "fsdp": 1, "tensor": 1}, 8, num_devices=2,
                                process_count=1, grad_accum_steps=4) == (2, 1, 1)
+
+
+def _matmul_lines(lowered_text: str) -> list[str]:
+  return [line for line in lowered_text.splitlines()
+          if "stablehlo.dot_general" in line or "stablehlo.convolution" in line]
+
+
+def test_bfloat16_compute_keeps_float32_state_and_float32_loss(setup):
+  """The bf16 policy (`config.model.dtype='bfloat16'`, here the stand-in's `dtype`): every
+  matmul and convolution of the step runs in bfloat16, parameters, optimiser state, BatchNorm
+  statistics, gradients and the loss stay float32, and 3 steps track float32 compute.
+
+  Measured (this CPU, 5 steps of these batches): the bf16 losses differ from the float32 ones
+  by 1.1e-4 .. 1.4e-3 relative (8.8e-4 at most over the first 3); bfloat16 keeps 8 bits of
+  mantissa (2^-8 = 3.9e-3). Tolerance: 5e-3 relative."""
+  mesh, st32, step32 = setup
+  st16, _, step16 = standin.setup(mesh, dtype=jax.numpy.bfloat16)
+  batches = [sharding.shard_batch(standin.device_batch(b), mesh)
+             for b, _ in zip(standin.make_iterator(8), range(3))]
+  lines32 = _matmul_lines(step32.lower(st32, batches[0]).as_text())
+  lines16 = _matmul_lines(step16.lower(st16, batches[0]).as_text())
+  assert lines32 and not any("bf16" in line for line in lines32)
+  assert len(lines16) == len(lines32) and all("bf16" in line for line in lines16)
+
+  # Gradients of the float32 parameters are float32 (the loss upcasts the bf16 prediction).
+  model = standin.StandIn(dtype=jax.numpy.bfloat16)
+  grad_fn = jax.value_and_grad(standin.loss_fn_for(model), has_aux=True)
+  (loss, _), grads = jax.eval_shape(grad_fn, st16.params, st16.batch_stats,
+                                    standin.device_batch(next(standin.make_iterator(8))), None)
+  assert loss.dtype == np.float32
+  assert {x.dtype for x in jax.tree.leaves(grads)} == {np.dtype(np.float32)}
+
+  losses = {}
+  for name, st, step in (("f32", jax.tree.map(lambda x: x.copy(), st32), step32),
+                         ("bf16", st16, step16)):
+    losses[name] = []
+    for batch in batches:
+      st, m = step(st, batch)
+      losses[name].append(float(m["loss"]))
+    floats = [x for x in jax.tree.leaves((st.params, st.opt_state, st.batch_stats))
+              if np.issubdtype(x.dtype, np.floating)]
+    assert floats and {x.dtype for x in floats} == {np.dtype(np.float32)}, name
+  f32, bf16 = np.array(losses["f32"]), np.array(losses["bf16"])
+  np.testing.assert_allclose(bf16, f32, rtol=5e-3)
+  assert np.max(np.abs(bf16 - f32) / f32) > 1e-6   # and bf16 really computed something else

@@ -26,51 +26,66 @@ def _kinit(names):
 
 
 class _Matching(nn.Module):
+  dtype: Any = jnp.float32
+
   @nn.compact
   def __call__(self, x, train):
     h = nn.Conv(16, (3, 3), kernel_init=_kinit((None, None, "conv_in", "conv_out")),
-                name="conv")(x)
-    return nn.relu(nn.BatchNorm(use_running_average=not train, momentum=0.9, name="bn")(h))
+                dtype=self.dtype, name="conv")(x)
+    return nn.relu(nn.BatchNorm(use_running_average=not train, momentum=0.9, dtype=self.dtype,
+                                name="bn")(h))
 
 
 class _Mono(nn.Module):
+  dtype: Any = jnp.float32
+
   @nn.compact
   def __call__(self, h):
     b = h.shape[0]
     tokens = h.reshape(b, H * W, -1)
     pos = self.param("pos_embed", nn.initializers.normal(0.02), (1, H * W, EMBED))
     cls = self.param("cls_token", nn.initializers.normal(0.02), (1, 1, EMBED))
-    tokens = nn.Dense(EMBED, kernel_init=_kinit(("conv_in", "embed")), name="proj")(tokens)
-    return nn.LayerNorm(name="norm")(tokens + pos + cls)
+    tokens = nn.Dense(EMBED, kernel_init=_kinit(("conv_in", "embed")), dtype=self.dtype,
+                      name="proj")(tokens)
+    tokens = tokens + pos.astype(self.dtype) + cls.astype(self.dtype)
+    return nn.LayerNorm(dtype=self.dtype, name="norm")(tokens)
 
 
 class _Combiner(nn.Module):
+  dtype: Any = jnp.float32
+
   @nn.compact
   def __call__(self, t):
-    h = nn.gelu(nn.Dense(2 * EMBED, kernel_init=_kinit(("embed", "mlp")), name="fc1")(t))
-    return t + nn.Dense(EMBED, kernel_init=_kinit(("mlp", "embed")), name="fc2")(h)
+    h = nn.gelu(nn.Dense(2 * EMBED, kernel_init=_kinit(("embed", "mlp")), dtype=self.dtype,
+                         name="fc1")(t))
+    return t + nn.Dense(EMBED, kernel_init=_kinit(("mlp", "embed")), dtype=self.dtype,
+                        name="fc2")(h)
 
 
 class _Prompt(nn.Module):
+  dtype: Any = jnp.float32
+
   @nn.compact
   def __call__(self, x):
-    p = nn.Conv(8, (3, 3), name="conv")(x)
-    return nn.GroupNorm(num_groups=2, name="gn")(p)
+    p = nn.Conv(8, (3, 3), dtype=self.dtype, name="conv")(x)
+    return nn.GroupNorm(num_groups=2, dtype=self.dtype, name="gn")(p)
 
 
 class StandIn(nn.Module):
-  """batch {'x': [B,H,W,3]} -> prediction [B,H,W]."""
+  """batch {'x': [B,H,W,3]} -> prediction [B,H,W] (in `dtype`, the compute dtype; parameters
+  are float32 whatever it is, as DriveMVS's `config.model.dtype`)."""
+  dtype: Any = jnp.float32
 
   @nn.compact
   def __call__(self, batch, *, train: bool = False):
-    x = batch["x"]
+    x = batch["x"].astype(self.dtype)
     b = x.shape[0]
-    h = _Matching(name="matching_encoder")(x, train)
-    h = nn.relu(nn.Dense(EMBED, name="cost_volume")(h))        # unannotated: shape fallback
-    tokens = _Mono(name="mono_encoder")(h)
-    tokens = _Combiner(name="combiner")(tokens)
-    p = _Prompt(name="prompt_encoder")(x).reshape(b, H * W, -1)
-    out = nn.Dense(1, name="decoder")(jnp.concatenate([tokens, p], -1))
+    h = _Matching(self.dtype, name="matching_encoder")(x, train)
+    h = nn.relu(nn.Dense(EMBED, dtype=self.dtype, name="cost_volume")(h))  # unannotated
+    tokens = _Mono(self.dtype, name="mono_encoder")(h)
+    tokens = _Combiner(self.dtype, name="combiner")(tokens)
+    p = _Prompt(self.dtype, name="prompt_encoder")(x).reshape(b, H * W, -1)
+    out = nn.Dense(1, dtype=self.dtype, name="decoder")(jnp.concatenate([tokens, p], -1))
     return out.reshape(b, H, W)
 
 
@@ -81,12 +96,15 @@ def init_fn(model: StandIn, batch_size: int = 2):
 
 
 def loss_fn_for(model: StandIn):
-  """The step's loss_fn: MSE to the target with BatchNorm stats updated, dropout-free."""
+  """The step's loss_fn: MSE to the target with BatchNorm stats updated, dropout-free; on the
+  prediction upcast to float32, as `step.model_loss_fn`."""
+  from drivemvs_jax.train import step as step_lib  # pylint: disable=g-import-not-at-top
 
   def loss_fn(params, batch_stats, batch, rng):
     del rng
     pred, upd = model.apply({"params": params, "batch_stats": batch_stats}, batch, train=True,
                             mutable=["batch_stats"])
+    pred = step_lib.float32_outputs(pred)
     err = jnp.mean((pred - batch["y"]) ** 2)
     terms = {"mse": err, "mean_pred": jnp.mean(pred)}
     return err, (terms, upd["batch_stats"])
@@ -120,10 +138,11 @@ def tree_to_numpy(tree: Any):
   return jax.tree.map(np.asarray, tree)
 
 
-def setup(mesh, *, fsdp_min_size: int = 64, optim_cfg=None, total_steps: int = 100):
-  """(state, shardings, jitted step, tx) for the stand-in on `mesh`."""
+def setup(mesh, *, fsdp_min_size: int = 64, optim_cfg=None, total_steps: int = 100,
+          dtype: Any = jnp.float32):
+  """(state, shardings, jitted step) for the stand-in on `mesh`, computing in `dtype`."""
   from drivemvs_jax.train import optim, sharding, state as state_lib, step as step_lib
-  model = StandIn()
+  model = StandIn(dtype=dtype)
   init = init_fn(model)
   optim_cfg = optim.default_optim_config() if optim_cfg is None else optim_cfg
   abstract = jax.eval_shape(init, jax.random.PRNGKey(0))
