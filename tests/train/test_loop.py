@@ -105,6 +105,33 @@ def test_init_from_a_run_loads_params_and_batch_stats(run_a, tmp_path, cache_dir
   assert sorted(train) == [1]
 
 
+def test_non_finite_weights_stop_the_run_naming_the_terms(run_a, tmp_path, cache_dir):
+  """`init_from` weights with one NaN kernel (run A's otherwise, so the compiled step is run
+  A's): the loop's finite check stops the run at step 1 with NonFiniteError naming the
+  non-finite loss terms, saves nothing and exits non-zero."""
+  from safetensors.numpy import save_file  # pylint: disable=g-import-not-at-top
+  work_a, _ = run_a
+  flat = {f"params/{k}": v for k, v in _final_params(work_a, STEPS).items()}
+  flat.update({f"batch_stats/{k}": v for k, v in checkpoint.read_params_file(
+      work_a / "checkpoints" / str(STEPS), "batch_stats").items()})
+  poisoned = sorted(k for k in flat if "matching_encoder" in k and k.endswith("kernel"))[0]
+  flat[poisoned] = np.full_like(flat[poisoned], np.nan)
+  weights = tmp_path / "nan_weights.safetensors"
+  save_file(flat, str(weights))
+  work = tmp_path / "non_finite"
+  proc = multihost.popen(["loop", CONFIG, str(work), json.dumps(
+      {"train.compilation_cache_dir": cache_dir, "train.eval_every": 0,
+       "init_from": str(weights)})], multihost.worker_env(devices=1))
+  log, _ = proc.communicate(timeout=900)
+  assert proc.returncode != 0, log[-3000:]
+  error = re.search(r"NonFiniteError: step 1: non-finite (.+) \(loss=nan\); stopping \(last "
+                    r"checkpoint: None\)", log)
+  assert error, (poisoned, log[-3000:])
+  named = set(error.group(1).split(", "))
+  assert {"loss", "depth"} <= named, named
+  assert _committed_steps(work) == []
+
+
 def _seeded_random(test_name):
   """A `random.Random` for a test's kill moments; the seed is printed (pytest shows it with a
   failure) and DRIVEMVS_TEST_SEED=<seed> replays the same draws."""
