@@ -128,7 +128,9 @@ def test_non_finite_weights_stop_the_run_naming_the_terms(run_a, tmp_path, cache
                     r"checkpoint: None\)", log)
   assert error, (poisoned, log[-3000:])
   named = set(error.group(1).split(", "))
-  assert {"loss", "depth"} <= named, named
+  # The total, the gradient norm and the terms the NaN features reach (the depth term leaves
+  # out non-finite pixels, of the GT and of the prediction alike, so it may stay finite).
+  assert {"loss", "l2_grads"} <= named and named & {"normals", "temporal", "sky", "grad"}, named
   assert _committed_steps(work) == []
 
 
