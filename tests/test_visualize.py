@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from drivemvs_jax import visualize
+from video_frames import read_rgb_frames
 
 VOXEL = 0.5
 
@@ -92,19 +93,6 @@ def _frames(count, hw=(34, 48)):
   return frames
 
 
-def _read_all(path):
-  cap = cv2.VideoCapture(str(path))
-  assert cap.isOpened(), path
-  frames = []
-  while True:
-    ok, frame = cap.read()
-    if not ok:
-      break
-    frames.append(frame[..., ::-1])
-  cap.release()
-  return frames
-
-
 def test_video_without_imageio_ffmpeg_is_mp4v_with_one_warning(tmp_path, monkeypatch, caplog):
   monkeypatch.setattr(visualize, "h264_backend", lambda: None)
   frames = _frames(6)
@@ -119,7 +107,7 @@ def test_video_without_imageio_ffmpeg_is_mp4v_with_one_warning(tmp_path, monkeyp
   fourcc = int(cap.get(cv2.CAP_PROP_FOURCC)).to_bytes(4, "little").decode().lower()
   cap.release()
   assert fourcc in ("mp4v", "fmp4"), fourcc  # FFmpeg reports MPEG-4 Part 2 as FMP4
-  read = _read_all(tmp_path / "depth.mp4")
+  read = read_rgb_frames(tmp_path / "depth.mp4")
   assert len(read) == 6 and all(f.shape == (34, 48, 3) for f in read)
   # Each decoded frame is its own picture (the square moves 4 px a frame).
   for i, frame in enumerate(read):
@@ -142,7 +130,7 @@ def test_video_with_imageio_ffmpeg_is_h264(tmp_path, caplog):
   meta = next(reader)
   assert meta["codec"] == "h264" and tuple(meta["size"]) == (48, 34)
   assert sum(1 for _ in reader) == 5
-  read = _read_all(tmp_path / "depth.mp4")
+  read = read_rgb_frames(tmp_path / "depth.mp4")
   assert len(read) == 5 and all(f.shape == (34, 48, 3) for f in read)
   for i, frame in enumerate(read):
     assert np.abs(frame[:33, :47].astype(float) - frames[i]).mean() < 3.0

@@ -13,6 +13,7 @@ import drivemvs_jax
 from drivemvs_jax import api, baselines, evaluate, predict, visualize
 from drivemvs_jax.data import clip_folder
 from drivemvs_jax.data import transforms
+from video_frames import read_rgb_frames
 
 
 @pytest.fixture(scope="module")
@@ -181,15 +182,7 @@ def test_clip_without_lidar_and_other_model_size(clip, tmp_path):
   # The video holds one frame per clip frame, each the vis picture (image | depth) of that
   # frame at its size; mp4v is lossy, so the pixels are compared on average. (cv2 reports
   # no frame count for this container: the frames are counted by reading them.)
-  cap = cv2.VideoCapture(str(out / "depth.mp4"))
-  assert cap.isOpened()
-  frames = []
-  while True:
-    ok, frame = cap.read()
-    if not ok:
-      break
-    frames.append(frame[..., ::-1])
-  cap.release()
+  frames = read_rgb_frames(out / "depth.mp4")
   assert len(frames) == ef.CLIP_FRAMES
   for f, frame in enumerate(frames):
     vis = cv2.imread(str(out / "vis" / f"{f:06d}.png"))[..., ::-1]
