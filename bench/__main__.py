@@ -18,6 +18,9 @@ Rows (every number is measured in this run, on this machine):
   fsdp       on paper, at scale: per-device compiled memory of configs/full.py's train step on
              an 8-device FSDP mesh of fake host devices for global batches 8, 16, 32, and the
              accelerators whose HBM holds it (`bench.train_memory --fsdp`; compiled, not run)
+  parts      only with `--only parts` (hours on a 2-core CPU): the per-part roofline of the
+             forward, `python -m bench.parts` with its defaults (full and mvsanywhere at
+             640x480, N = 2 and 7, T = 1 and 4)
 
 The same script runs on a GPU host: JAX picks the accelerator, nothing else changes.
 """
@@ -325,6 +328,9 @@ def print_table(results: dict[str, Any]) -> None:
     from bench import train_memory  # pylint: disable=g-import-not-at-top
     print("\ncompile-only train step, per device (CPU backend, fake host devices):\n")
     print(train_memory.format_fsdp_table(results["fsdp"]))
+  if results.get("parts"):
+    from bench import parts as parts_lib  # pylint: disable=g-import-not-at-top
+    print("\n" + parts_lib.format_table(results["parts"]))
   if results.get("sharded"):
     print("\n| devices | step s | examples/s |")
     print("|---|---|---|")
@@ -341,7 +347,7 @@ def main(argv=None) -> int:
   parser.add_argument("--quick", action="store_true", help="headline rows only (~7 min on 2 CPU cores)")
   parser.add_argument("--json", default="", help="write the results here ('-' = stdout)")
   parser.add_argument("--only", default="", help="comma list of: peak,forward,memory,train,"
-                      "data,sharded,fsdp")
+                      "data,sharded,fsdp,parts (parts only when named)")
   parser.add_argument("--repeats", type=int, default=0)
   parser.add_argument("--train-configs", default="")
   parser.add_argument("--train-batch", type=int, default=0)
@@ -459,6 +465,11 @@ def main(argv=None) -> int:
   if "fsdp" in sections:
     results["fsdp"] = train_memory.fsdp_rows(args.fsdp_config, args.fsdp_devices,
                                              fsdp_batches, log=log)
+
+  if "parts" in sections:
+    from bench import parts as parts_lib  # pylint: disable=g-import-not-at-top
+    results["parts"] = parts_lib.run_grid(parts_lib.DEFAULT_VARIANTS, (480, 640), (2, 7),
+                                          (1, 4), args.repeats or 3, log=log)
 
   if args.json == "-":
     print(json.dumps(results, default=float))

@@ -78,6 +78,27 @@ def matmul_peak(n: int = 2048, dtype=jnp.float32, repeats: int = 5) -> dict[str,
           **t}
 
 
+def memory_bandwidth(nbytes: int = 256 * 2**20, repeats: int = 5) -> dict[str, float]:
+  """Achieved bytes/s of a jitted streaming `x * a + b` on an f32 array of `nbytes`, far
+  larger than any cache: each call reads the array once and writes it once (2 x nbytes), the
+  machine's practical memory limit. The input is donated and the output fed back, so the
+  write reuses the same buffer: a fresh output each call would time the first-touch page
+  faults of new memory instead (on a CPU host ~15x slower than the stream itself)."""
+  x = jnp.ones((nbytes // 4,), jnp.float32)
+  a, b = jnp.float32(1.0), jnp.float32(0.0)
+  step = jax.jit(lambda x, a, b: x * a + b, donate_argnums=0)
+  for _ in range(2):
+    x = jax.block_until_ready(step(x, a, b))
+  times = []
+  for _ in range(repeats):
+    start = time.perf_counter()
+    x = jax.block_until_ready(step(x, a, b))
+    times.append(time.perf_counter() - start)
+  median = statistics.median(times)
+  return {"array_bytes": float(x.size * 4), "bytes_per_s": 2.0 * x.size * 4 / median,
+          "median_s": median, "min_s": min(times), "repeats": repeats}
+
+
 def gb(x: float) -> float:
   return x / 1e9
 
