@@ -545,6 +545,12 @@ def measure_peaks(log=lambda *a: None) -> dict[str, Any]:
           "stream_bytes": bw["array_bytes"]}
 
 
+def rescore(config: dict[str, Any], peak_flops: float, peak_bw: float) -> None:
+  """Recompute a `run_config` result's roofline columns against other peaks (in place)."""
+  for r in [config["forward"]] + config["parts"]:
+    r.update(roofline(r["flops"], r["bytes"], r["seconds"], peak_flops, peak_bw))
+
+
 def run_grid(variants: Sequence[str], image_hw, sources: Sequence[int],
              frames: Sequence[int], repeats: int, parts: Sequence[str] = PARTS,
              profile_dir: str = "", log=lambda *a: None) -> dict[str, Any]:
@@ -561,6 +567,15 @@ def run_grid(variants: Sequence[str], image_hw, sources: Sequence[int],
     if where:
       result["profile_dir"] = os.path.abspath(where)
       log(f"profiler trace of one {v} N={n} T={t} forward written to {result['profile_dir']}")
+    # On a shared or throttled host one measurement of the peaks can be well below what the
+    # parts then reach (85 vs 123 GFLOP/s minutes apart on the 2-core VM): measure again
+    # after every config and score every row against the highest seen, as bench/__main__.py
+    # does for its forward rows.
+    again = measure_peaks(log)
+    for key in ("flops_per_s", "bytes_per_s"):
+      result["peaks"][key] = max(result["peaks"][key], again[key])
+  for config in result["configs"]:
+    rescore(config, result["peaks"]["flops_per_s"], result["peaks"]["bytes_per_s"])
   return result
 
 
