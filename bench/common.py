@@ -45,10 +45,20 @@ def flops(compiled) -> float:
 
   XLA counts a while loop's body once, whatever its trip count: for programs with `lax.scan`
   / `lax.map` (scanned ViT blocks, plane or query chunks) this is a lower bound."""
+  return _cost(compiled, "flops")
+
+
+def bytes_accessed(compiled) -> float:
+  """'bytes accessed' of one call from XLA's cost analysis (0 if not reported; a lower bound
+  for programs with while loops, as `flops`)."""
+  return _cost(compiled, "bytes accessed")
+
+
+def _cost(compiled, key: str) -> float:
   analysis = compiled.cost_analysis()
   if isinstance(analysis, (list, tuple)):
     analysis = analysis[0] if analysis else {}
-  return float((analysis or {}).get("flops", 0.0))
+  return float((analysis or {}).get(key, 0.0))
 
 
 def memory(compiled) -> dict[str, float]:

@@ -255,14 +255,6 @@ class _MethodModule:
 # ------------------------------------------------------------------------------------------
 
 
-def bytes_accessed(compiled) -> float:
-  """'bytes accessed' of XLA's cost analysis of one call (0 if not reported)."""
-  analysis = compiled.cost_analysis()
-  if isinstance(analysis, (list, tuple)):
-    analysis = analysis[0] if analysis else {}
-  return float((analysis or {}).get("bytes accessed", 0.0))
-
-
 def has_loop(compiled) -> bool:
   """Whether the compiled program has a while loop (XLA then counts its body once)."""
   return bool(re.search(r"\bwhile\(", compiled.as_text() or ""))
@@ -300,7 +292,8 @@ def measure_computation(fn: Callable, args: Sequence[Any], repeats: int,
     with jax.profiler.trace(profile_dir):
       jax.block_until_ready(compiled(*args))
   return {"compile_s": compile_s, "flops": common.flops(compiled),
-          "bytes": bytes_accessed(compiled), "matmul_flops": matmul, "loop": has_loop(compiled),
+          "bytes": common.bytes_accessed(compiled), "matmul_flops": matmul,
+          "loop": has_loop(compiled),
           "seconds": t["median_s"], "min_seconds": t["min_s"]}
 
 
@@ -374,10 +367,8 @@ def run_config(variant: str, image_hw, sources: int, frames: int, repeats: int,
   log(f"{variant} {image_hw[0]}x{image_hw[1]} N={sources} T={frames}: recorded {len(calls)} "
       f"calls in {record_s:.1f} s; whole forward")
   fwd = whole_forward(model, variables, batch, repeats, profile_dir)
-  fwd.update(roofline(fwd["flops"], fwd["bytes"], fwd["seconds"], peak_flops, peak_bw))
   rows = measure_parts(calls, variables, repeats, parts, log)
   for r in rows:
-    r.update(roofline(r["flops"], r["bytes"], r["seconds"], peak_flops, peak_bw))
     r["fraction_of_forward"] = r["seconds"] / fwd["seconds"]
   parts_s = sum(r["seconds"] for r in rows)
   out = {"variant": variant, "image_hw": list(image_hw), "sources": sources, "frames": frames,
@@ -388,6 +379,7 @@ def run_config(variant: str, image_hw, sources: int, frames: int, repeats: int,
          "missing_parts": [p for p in parts if p not in {r["part"] for r in rows}],
          # Every part the forward called, chosen or not.
          "recorded_calls": {p: sum(c.part == p for c in calls) for p in PARTS}}
+  rescore(out, peak_flops, peak_bw)
   if profile_dir:
     out["profile_dir"] = os.path.abspath(profile_dir)
   return out
