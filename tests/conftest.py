@@ -50,26 +50,33 @@ def _has_gpu() -> bool:
   return os.path.exists("/dev/nvidia0") and os.environ.get("DRIVEMVS_GPU_TESTS") == "1"
 
 
-# The files that take longest (CI's --durations), longest first. CI runs the suite on 2
-# workers that take whole files (`-n 2 --dist loadfile`, so module fixtures are built once) in
-# this order (`--no-loadscope-reorder`; xdist would otherwise hand out the files with the most
-# tests first): the long files alternate between the workers and none starts last on its own.
+# The files that take longest (CI's --durations), longest first, then the heavy run's. CI runs
+# the suite on 2 workers that take whole files (`-n 2 --dist loadfile`, so module fixtures are
+# built once) in this order (`--no-loadscope-reorder`; xdist would otherwise hand out the files
+# with the most tests first): the long files alternate between the workers and none starts last
+# on its own.
 _LONGEST_FIRST = (
-    "tests/train/test_loop.py",
-    "tests/models/test_full_model.py",
     "tests/models/test_release_full_model.py",
-    "tests/tools/test_parity.py",
-    "tests/train/test_release_end_to_end.py",
-    "tests/models/test_temporal_zero_init.py",
     "tests/models/test_release_zero_init.py",
-    "tests/eval/test_evaluate.py",
+    "tests/train/test_sharding.py",
+    "tests/models/test_full_model.py",
     "tests/eval/test_predict.py",
     "tests/eval/test_multi_device.py",
-    "tests/test_accelerator_check.py",
-    "tests/train/test_builder.py",
-    "tests/models/test_drivemvs.py",
+    "tests/models/test_temporal_zero_init.py",
+    "tests/eval/test_eval_switches.py",
     "tests/tools/test_mutations.py",
-    "tests/train/test_sharding.py",
+    "tests/models/test_prompt_refiner.py",
+    "tests/models/test_combiner.py",
+    "tests/models/test_prompt_encoder.py",
+    "tests/test_losses.py",
+    # The heavy run's (`-m heavy`; deselected by default).
+    "tests/train/test_loop.py",
+    "tests/train/test_release_end_to_end.py",
+    "tests/convert/test_convert_vda.py",
+    "tests/eval/test_evaluate.py",
+    "tests/test_bench_parts.py",
+    "tests/models/test_drivemvs.py",
+    "tests/models/test_drivemvs_prompt_refiner.py",
 )
 
 

@@ -15,6 +15,9 @@ from bench import common
 from bench import parts
 from bench.__main__ import _abstract_variables, _model, synthetic_batch
 
+# A bench tool's checks (about a minute of compiles): the heavy run's, beside bench/.
+pytestmark = pytest.mark.heavy
+
 HW = (64, 96)
 SOURCES = 2
 # The test variant has no prompt refiner (the release variants do).

@@ -72,6 +72,7 @@ def converted(vda_file, tmp_path_factory):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_temporal_layers_come_from_vda_and_the_rest_is_a_fresh_init(converted):
   out, sd, variables = converted
   got = common.flatten_tree(variables)

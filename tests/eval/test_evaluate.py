@@ -257,6 +257,7 @@ def test_missing_benchmark_data_names_what_is_missing(config, tmp_path):
 
 
 @pytest.mark.slow
+@pytest.mark.heavy
 def test_jitted_eval_step_of_the_tiny_model(config, tmp_path):
   """configs/tiny.py's DriveMVS (randomly initialised) through the jitted eval step on a clip.
 

@@ -12,6 +12,9 @@ from drivemvs_jax.convert import common
 from drivemvs_jax.models import drivemvs
 from drivemvs_jax.models import variants
 
+# The whole `test` model's invariances (a minute of compiles; the cost volume's own
+# permutation, padding and invalid-prompt tests run in CI: tests/models/test_pacv.py).
+pytestmark = pytest.mark.heavy
 H, W, T, N = 64, 96, 2, 2
 # Zero-initialised output projections of DriveMVS's own branches.
 ZERO_PROJ = re.compile(r"params/(cost_volume/fusion_abs|combiner/(mono_sa|metric_sa|metric_ca)"

@@ -11,6 +11,9 @@ from drivemvs_jax import losses
 from drivemvs_jax.models import drivemvs
 from drivemvs_jax.models import variants
 
+# Three compiles of the whole `test` model (about a minute and a half): the heavy run's; the
+# refiner's own tests (tests/models/test_prompt_refiner.py) run in CI.
+pytestmark = pytest.mark.heavy
 H, W, T, N = 64, 96, 2, 2
 
 
@@ -107,6 +110,7 @@ def test_refined_s0_moves_towards_the_prompts(setup):
 
 
 @pytest.mark.slow  # compiles the whole forward again
+@pytest.mark.heavy
 def test_gradients_reach_the_refiner_head_through_the_loss(setup):
   # Differentiated w.r.t. the refiner only (the rest closed over): the backward pass stays
   # small, and the loss sees the refined s0 and the prelim term.

@@ -310,6 +310,7 @@ class _FramewiseRefiner(nn.Module):
     return self.prompt_refiner(*args)
 
 
+@pytest.mark.heavy
 def test_per_frame_remat_gives_the_same_params_outputs_and_gradients():
   rng = np.random.default_rng(6)
   bt, frames = 4, 2

@@ -228,6 +228,7 @@ def _flat(tree):
 
 
 @pytest.mark.slow  # compiles init and forward + backward of the `test` model
+@pytest.mark.heavy
 def test_model_with_transferred_source_prompts_runs_and_learns():
   cfg = variants.model_config("test", transfer_source_prompts=True)
   assert not variants.model_config("test").transfer_source_prompts

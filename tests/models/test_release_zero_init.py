@@ -119,6 +119,7 @@ def test_conversion_fills_mvsanywhere_and_reports_the_release_pathways(converted
   assert np.any(flat["params/combiner/prompt_fusers_0/fc1/kernel"])  # real initial values
 
 
+@pytest.mark.heavy  # T = 1 is also checked against our MVSAnywhere at T = 2 below
 def test_t1_without_prompts_reproduces_the_pytorch_vectors(converted):
   """Every output and intermediate of the file at its tolerances, s1..s3 of the heads left out
   (other resolutions), with MVSAnywhere's range and one refinement pass."""
@@ -148,7 +149,8 @@ def _pass0_rows(out, prelim):
   return rows
 
 
-@pytest.mark.parametrize("frames", [1, 2])
+# T = 1 is also MVSAnywhere frame by frame at T = 2 (one compile of each length): heavy.
+@pytest.mark.parametrize("frames", [pytest.param(1, marks=pytest.mark.heavy), 2])
 @pytest.mark.parametrize("prompts", ["none", "random"])
 def test_release_at_zero_init_is_mvsanywhere_frame_by_frame(converted, frames, prompts):
   """T = 1 (the file's samples as a batch) and T = 2 (as one clip): pass 0 up to the refiner

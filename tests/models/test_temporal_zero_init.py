@@ -114,7 +114,8 @@ def _max_errors(got_rows, ref_rows):
   return errs
 
 
-@pytest.mark.parametrize("num_frames", [2, 4])
+# T = 4 compiles a clip twice the length (about a minute each): the heavy run's.
+@pytest.mark.parametrize("num_frames", [2, pytest.param(4, marks=pytest.mark.heavy)])
 @pytest.mark.parametrize("prompts", ["none", "random"])
 def test_clip_at_zero_init_equals_mvsanywhere_frame_by_frame(models, num_frames, prompts):
   vf, dmvs, mvsa = models
@@ -162,6 +163,7 @@ def test_two_frame_clip_matches_the_pytorch_vectors(models, prompts):
                        parity.full_model_checks(run))
 
 
+@pytest.mark.heavy  # the clip-equals-frames test at T = 2 runs in CI
 def test_temporal_layers_are_exactly_the_identity_at_init(models):
   """Inside the decoder: what each temporal layer returns is bit-for-bit what it received (its
   residual branch ends in zeros), at T = 4 with prompts."""

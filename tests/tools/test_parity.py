@@ -42,6 +42,7 @@ def test_tool_passes_on_every_public_file(capsys):
   assert text.count("== ") == len(PUBLIC)
 
 
+@pytest.mark.heavy
 def test_tool_as_drivemvs_with_random_prompts(capsys):
   path = DATA / "full_model_public.safetensors"
   assert parity.main([str(path), "--as", "drivemvs", "--prompts", "random"]) == 0

@@ -1,10 +1,12 @@
 """The summary tool on the fast `test` variant."""
 import numpy as np
+import pytest
 
 from drivemvs_jax.models import variants
 from drivemvs_jax.tools import summary
 
 
+@pytest.mark.heavy
 def test_summary_counts_and_flops(capsys):
   cfg = variants.model_config("test")
   s = summary.summarize(cfg, (64, 96), frames=2, sources=2)

@@ -2,6 +2,7 @@
 
 import jax
 import numpy as np
+import pytest
 from jax.sharding import PartitionSpec as P
 
 import loop_test_config
@@ -19,6 +20,7 @@ def _shapes(config):
           for key in batch_lib.REQUIRED_KEYS + (batch_lib.DEPTH,)}
 
 
+@pytest.mark.heavy
 def test_abstract_state_is_the_initialised_state_and_the_step_lowers_on_it():
   """On data=4 x fsdp=2 (8 devices, batch 8): the initialised state is the abstract state,
   leaf by leaf (shape, dtype, sharding); FSDP splits the parameters and Adam's moments as

@@ -25,7 +25,7 @@ import loop_test_config
 import multihost
 from drivemvs_jax.train import checkpoint
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.heavy]
 STEPS = 10
 CONFIG = str(pathlib.Path(loop_test_config.__file__))
 REQUIRED = ("step", "loss", "depth", "grad", "normals", "temporal", "sky", "l2_grads",

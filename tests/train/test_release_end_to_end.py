@@ -22,7 +22,7 @@ import pytest
 
 from drivemvs_jax.train import checkpoint
 
-pytestmark = pytest.mark.slow
+pytestmark = [pytest.mark.slow, pytest.mark.heavy]
 ROOT = pathlib.Path(__file__).resolve().parents[2]
 CONFIG = f"{ROOT / 'configs' / 'release.py'}:size=test"
 CLIP_FRAMES = 4
