@@ -57,7 +57,6 @@ def _has_gpu() -> bool:
 # on its own.
 _LONGEST_FIRST = (
     "tests/models/test_release_full_model.py",
-    "tests/models/test_release_zero_init.py",
     "tests/train/test_sharding.py",
     "tests/models/test_full_model.py",
     "tests/eval/test_predict.py",
@@ -77,6 +76,7 @@ _LONGEST_FIRST = (
     "tests/test_bench_parts.py",
     "tests/models/test_drivemvs.py",
     "tests/models/test_drivemvs_prompt_refiner.py",
+    "tests/models/test_release_zero_init.py",
 )
 
 

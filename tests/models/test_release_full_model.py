@@ -66,9 +66,7 @@ def main_run(files):
 # relative poses, the transfer, the hints, the prompt encoding's masks, the token masks and
 # the overall mask exactly equal; the heuristic range 1.1e-7 relative.
 CASES = [(MAIN, "both", ""), (MODES, "cur_only", "cur_only/"), (MODES, "src_only", "src_only/"),
-         (MODES, "none", "none/"),
-         # K = 2 sources compiles the model again (half a minute): the heavy run's.
-         pytest.param(N2, "both", "", marks=pytest.mark.heavy)]
+         (MODES, "none", "none/"), (N2, "both", "")]
 
 
 @pytest.mark.parametrize("path,mode,prefix", CASES,

@@ -35,6 +35,10 @@ from drivemvs_jax.convert import mvsanywhere as convert_mvsa
 from drivemvs_jax.models import variants
 from drivemvs_jax.tools import parity
 
+# Four compiles of the release form at the vectors' widths (two minutes): the heavy run's. CI
+# holds the release form to the PyTorch release itself on every set
+# (tests/models/test_release_full_model.py).
+pytestmark = pytest.mark.heavy
 DATA = pathlib.Path(__file__).resolve().parents[1] / "data"
 FULL_FILES = sorted(DATA.glob("full_model_*.safetensors"))
 OTHER_HEADS = re.compile(r".*_s[123]_b1hw$")  # the release's x2 heads s1..s3
@@ -119,7 +123,6 @@ def test_conversion_fills_mvsanywhere_and_reports_the_release_pathways(converted
   assert np.any(flat["params/combiner/prompt_fusers_0/fc1/kernel"])  # real initial values
 
 
-@pytest.mark.heavy  # T = 1 is also checked against our MVSAnywhere at T = 2 below
 def test_t1_without_prompts_reproduces_the_pytorch_vectors(converted):
   """Every output and intermediate of the file at its tolerances, s1..s3 of the heads left out
   (other resolutions), with MVSAnywhere's range and one refinement pass."""
@@ -149,8 +152,7 @@ def _pass0_rows(out, prelim):
   return rows
 
 
-# T = 1 is also MVSAnywhere frame by frame at T = 2 (one compile of each length): heavy.
-@pytest.mark.parametrize("frames", [pytest.param(1, marks=pytest.mark.heavy), 2])
+@pytest.mark.parametrize("frames", [1, 2])
 @pytest.mark.parametrize("prompts", ["none", "random"])
 def test_release_at_zero_init_is_mvsanywhere_frame_by_frame(converted, frames, prompts):
   """T = 1 (the file's samples as a batch) and T = 2 (as one clip): pass 0 up to the refiner

@@ -163,7 +163,6 @@ def test_two_frame_clip_matches_the_pytorch_vectors(models, prompts):
                        parity.full_model_checks(run))
 
 
-@pytest.mark.heavy  # the clip-equals-frames test at T = 2 runs in CI
 def test_temporal_layers_are_exactly_the_identity_at_init(models):
   """Inside the decoder: what each temporal layer returns is bit-for-bit what it received (its
   residual branch ends in zeros), at T = 4 with prompts."""
