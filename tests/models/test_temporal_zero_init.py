@@ -163,6 +163,8 @@ def test_two_frame_clip_matches_the_pytorch_vectors(models, prompts):
                        parity.full_model_checks(run))
 
 
+# The two tests below run 4-frame clips, the program of the T = 4 equivalence: the heavy run's.
+@pytest.mark.heavy
 def test_temporal_layers_are_exactly_the_identity_at_init(models):
   """Inside the decoder: what each temporal layer returns is bit-for-bit what it received (its
   residual branch ends in zeros), at T = 4 with prompts."""
@@ -176,6 +178,7 @@ def test_temporal_layers_are_exactly_the_identity_at_init(models):
       np.testing.assert_array_equal(dec[name + "_temporal"], dec[name], err_msg=f"pass{p} {name}")
 
 
+@pytest.mark.heavy
 def test_control_a_nonzero_temporal_projection_mixes_the_frames(models):
   """The equivalence is not vacuous: with one temporal `proj_out` made nonzero, frame 0's depth
   changes when another frame of the clip changes (and not without)."""
