@@ -110,7 +110,6 @@ def test_refined_s0_moves_towards_the_prompts(setup):
 
 
 @pytest.mark.slow  # compiles the whole forward again
-@pytest.mark.heavy
 def test_gradients_reach_the_refiner_head_through_the_loss(setup):
   # Differentiated w.r.t. the refiner only (the rest closed over): the backward pass stays
   # small, and the loss sees the refined s0 and the prelim term.
