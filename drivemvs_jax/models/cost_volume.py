@@ -177,14 +177,15 @@ def _normalize_over_views(x: Array, view_valid: Array) -> Array:
 
 def _l2_normalize(x: Array, eps: float = NORMALIZE_EPS) -> Array:
   """torch.nn.functional.normalize: x / max(||x||, eps) over the last axis."""
-  return x / jnp.maximum(jnp.linalg.norm(x, axis=-1, keepdims=True), eps)
+  norm = jnp.sqrt(layers.sum_short_axis(x * x))
+  return x / jnp.maximum(norm, eps)[..., None]
 
 
 def _cosine_similarity(a: Array, b: Array, eps: float = COSINE_EPS) -> Array:
   """torch.nn.functional.cosine_similarity over the last axis (norms clamped to eps)."""
-  na = jnp.maximum(jnp.linalg.norm(a, axis=-1, keepdims=True), eps)
-  nb = jnp.maximum(jnp.linalg.norm(b, axis=-1, keepdims=True), eps)
-  return jnp.sum((a / na) * (b / nb), axis=-1)
+  na = jnp.maximum(jnp.sqrt(layers.sum_short_axis(a * a)), eps)[..., None]
+  nb = jnp.maximum(jnp.sqrt(layers.sum_short_axis(b * b)), eps)[..., None]
+  return layers.sum_short_axis((a / na) * (b / nb))
 
 
 _sample_bilinear_bn = jax.vmap(jax.vmap(warp.bilinear_sample))  # [B,N,h,w,C], [B,N,h,w,2]
@@ -376,7 +377,8 @@ class CostVolume(nn.Module):
       points, uv, z = project_plane(depth)
       warped = _sample_bilinear_bn(src_feats, uv)  # [B, N, h, w, C]
       mask = (z > 0).astype(f32)
-      dot = jnp.sum(warped * ref_b, axis=-1) * mask
+      # Short-axis sums as adds (layers.sum_short_axis): the per-plane work's hot spot.
+      dot = layers.sum_short_axis(warped * ref_b) * mask
       src_ray = _l2_normalize(points - src_centres[:, :, None, None])
       cosine = _cosine_similarity(cur_ray_b, src_ray)
       z_norm = (z - dmin_b) / dmax_b
@@ -513,10 +515,11 @@ def _masked_softmax_sum(score: Array, logit: Array, valid: Array) -> Array:
   """
   valid = jnp.broadcast_to(valid, logit.shape)
   masked = jnp.where(valid, logit, -jnp.inf)
-  peak = jnp.max(masked, axis=1, keepdims=True)
+  # N is short: maximum and sums as chains (layers.sum_short_axis says why).
+  peak = layers.max_short_axis(masked, axis=1)[:, None]
   peak = jnp.where(jnp.isfinite(peak), peak, 0.0)
   # Double where: invalid entries reach exp as exp(0), so neither values nor gradients blow up.
   expo = jnp.where(valid, jnp.exp(jnp.where(valid, logit - peak, 0.0)), 0.0)
-  denom = jnp.sum(expo, axis=1)
-  weighted = jnp.sum(expo * jnp.where(valid, score, 0.0), axis=1)
+  denom = layers.sum_short_axis(expo, axis=1)
+  weighted = layers.sum_short_axis(expo * jnp.where(valid, score, 0.0), axis=1)
   return weighted / jnp.where(denom > 0, denom, 1.0)

@@ -320,3 +320,32 @@ def test_mlp_matches_numpy():
   p32 = jax.tree.map(lambda a: jnp.asarray(a, jnp.float32), p)
   got = np.asarray(layers.MLPStack((8, 4, 2)).apply({"params": p32}, jnp.asarray(x, jnp.float32)))
   np.testing.assert_allclose(got, h, atol=1e-4)
+
+
+# --------------------------------------------------------------------------------------------
+# Short-axis reductions written as chains (the cost volume's and softmax-over-views' sums).
+# --------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("shape,axis", [((5, 7, 16), -1), ((3, 7, 4, 5), 1), ((2, 3), 0),
+                                        ((4, 1), -1)])
+def test_short_axis_sum_and_max_match_float64(shape, axis):
+  seed = 1234 + len(shape)
+  print(f"seed {seed}")
+  x = np.random.default_rng(seed).normal(size=shape).astype(np.float32)
+  got_sum = np.asarray(jax.jit(lambda v: layers.sum_short_axis(v, axis))(x))
+  got_max = np.asarray(jax.jit(lambda v: layers.max_short_axis(v, axis))(x))
+  want_sum = np.sum(x.astype(np.float64), axis=axis)
+  assert got_sum.shape == want_sum.shape
+  # A chain of n float32 adds: error below n ulps of the running magnitude.
+  bound = shape[axis] * np.finfo(np.float32).eps * np.sum(np.abs(x), axis=axis)
+  assert np.all(np.abs(got_sum - want_sum) <= bound + 1e-30)
+  np.testing.assert_array_equal(got_max, np.max(x, axis=axis))
+
+
+def test_short_axis_sum_gradient_is_ones_and_max_gradient_one_hot():
+  x = jnp.asarray([[1.0, 3.0, 2.0], [-1.0, -5.0, -0.5]], jnp.float32)
+  np.testing.assert_array_equal(jax.grad(lambda v: jnp.sum(layers.sum_short_axis(v)))(x),
+                                np.ones((2, 3), np.float32))
+  np.testing.assert_array_equal(jax.grad(lambda v: jnp.sum(layers.max_short_axis(v)))(x),
+                                [[0, 1, 0], [0, 0, 1]])
