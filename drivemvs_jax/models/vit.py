@@ -6,7 +6,7 @@ position-embedding resize by PyTorch bicubic (A = -0.75) with scale (n + 0.1) / 
 
 `Block` is shared with the Triple-Cues Combiner; its attention takes an optional boolean mask
 and goes through `jax.nn.dot_product_attention`, so a fused kernel is used where the backend has
-one.
+one (on CPU, long unmasked attention runs in query blocks: `dot_product_attention`).
 
 Parameter names (`cls_token`, `pos_embed`, `patch_embed/proj`, `blocks_{i}/{norm1, attn/qkv,
 attn/proj, ls1, norm2, mlp/fc1, mlp/fc2, ls2}`, `norm`) mirror the PyTorch state dict, see
@@ -59,6 +59,11 @@ INTERPOLATE_OFFSET = 0.1
 LAYERS = "layers"
 
 
+# On the CPU backend, unmasked attention with more queries than this runs in query blocks of
+# this many rows (`_query_blocked_attention`); 128 / 256 / 384 measured, 256 fastest.
+CPU_QUERY_BLOCK = 256
+
+
 def dot_product_attention(q: Array, k: Array, v: Array, mask: Optional[Array] = None,
                           implementation: Optional[str] = None) -> Array:
   """softmax(q k^T / sqrt(hd)) v with an optional boolean key mask.
@@ -72,13 +77,37 @@ def dot_product_attention(q: Array, k: Array, v: Array, mask: Optional[Array] = 
   Returns:
     [B, Lq, heads, hd]. A query row whose keys are all masked returns exactly 0 (never NaN and
     never the uniform average that a large-negative fill would give).
+
+  On the CPU backend, with no mask, no explicit implementation and Lq > `CPU_QUERY_BLOCK`, the
+  queries run in blocks (same result up to float rounding); every other case is one
+  `jax.nn.dot_product_attention` call, so GPU and TPU keep their fused kernels.
   """
+  if (mask is None and implementation is None and q.shape[1] > CPU_QUERY_BLOCK
+      and jax.default_backend() == "cpu"):
+    return _query_blocked_attention(q, k, v, CPU_QUERY_BLOCK)
   out = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=implementation)
   if mask is not None:
     mask = jnp.broadcast_to(mask, (q.shape[0], q.shape[2], q.shape[1], k.shape[1]))
     any_key = jnp.any(mask, axis=-1)  # [B, heads, Lq]
     out = jnp.where(jnp.transpose(any_key, (0, 2, 1))[..., None], out, jnp.zeros_like(out))
   return out
+
+
+def _query_blocked_attention(q: Array, k: Array, v: Array, block: int) -> Array:
+  """Unmasked attention with the queries in blocks of `block` rows, one after the other.
+
+  Why: XLA:CPU computes q k^T, the softmax and the product with v over the whole
+  [B, heads, Lq, Lk] logits, which at Lq = Lk = 1201 (640x480, 12 heads) is 69 MB and leaves
+  the caches on every pass; per block of 256 queries it is 15 MB. Measured on a stack of 4
+  ViT-B blocks at L = 1201: 1.27 s vs 1.67 s (docs/DECISIONS.md). q [B, Lq, heads, hd],
+  k / v [B, Lk, heads, hd] -> [B, Lq, heads, hd].
+  """
+  b, lq = q.shape[:2]
+  n = -(-lq // block)
+  q = jnp.pad(q, ((0, 0), (0, n * block - lq), (0, 0), (0, 0)))  # padded rows are dropped
+  q_blocks = jnp.moveaxis(q.reshape((b, n, block) + q.shape[2:]), 1, 0)
+  out = jax.lax.map(lambda qb: jax.nn.dot_product_attention(qb, k, v), q_blocks)
+  return jnp.moveaxis(out, 0, 1).reshape((b, n * block) + out.shape[3:])[:, :lq]
 
 
 def layer_norm(name: str, dtype: Dtype, param_dtype: Dtype) -> nn.LayerNorm:

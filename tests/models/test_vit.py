@@ -216,3 +216,31 @@ def test_mono_encoder_in_full_model(path, scan):
   # TOL["tokens"] without its near-stationary relaxation: the mono encoder sees one image.
   checks = _token_checks(feats, vf.intermediates, layers, "mono_feats/", parity.TOL["tokens"])
   parity.assert_checks(f"{path.stem} mono_feats", checks)
+
+
+def _np_attention(q, k, v):
+  """float64 softmax(q k^T / sqrt(hd)) v; q [B, Lq, heads, hd], k / v [B, Lk, heads, hd]."""
+  q, k, v = (np.asarray(a, np.float64) for a in (q, k, v))
+  logits = np.einsum("bqhd,bkhd->bhqk", q, k) / np.sqrt(q.shape[-1])
+  weights = np.exp(logits - logits.max(-1, keepdims=True))
+  weights /= weights.sum(-1, keepdims=True)
+  return np.einsum("bhqk,bkhd->bqhd", weights, v)
+
+
+@pytest.mark.parametrize("lq,lk", [(2 * vit.CPU_QUERY_BLOCK + 37, 300), (vit.CPU_QUERY_BLOCK + 1, 7)])
+def test_query_blocked_attention_matches_float64_and_its_gradient_the_one_pass(lq, lk):
+  # On this (CPU) backend Lq > CPU_QUERY_BLOCK takes the blocked path: a last block that is
+  # mostly padding and keys fewer than the block must give the same rows as one pass.
+  seed = 77 + lq
+  print(f"seed {seed}")
+  rng = np.random.default_rng(seed)
+  q = rng.normal(size=(2, lq, 3, 8)).astype(np.float32)
+  k, v = (rng.normal(size=(2, lk, 3, 8)).astype(np.float32) for _ in range(2))
+  assert jax.default_backend() == "cpu"
+  got = np.asarray(jax.jit(vit.dot_product_attention)(q, k, v))
+  np.testing.assert_allclose(got, _np_attention(q, k, v), rtol=0, atol=2e-6)
+  loss = lambda fn: lambda *a: jnp.sum(jnp.sin(fn(*a)))
+  blocked = jax.jit(jax.grad(loss(vit.dot_product_attention), argnums=(0, 1, 2)))(q, k, v)
+  one_pass = jax.jit(jax.grad(loss(jax.nn.dot_product_attention), argnums=(0, 1, 2)))(q, k, v)
+  for a, b in zip(blocked, one_pass):
+    np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=2e-5)
