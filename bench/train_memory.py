@@ -69,8 +69,10 @@ def measure(config) -> dict[str, Any]:
                                      config.data.num_sources, batch=config.train.batch_size)
   step, state, device_batch, mesh = bench_main._train_step_parts(  # pylint: disable=protected-access
       config, batch, abstract=True)
+  from drivemvs_jax.models import vit  # pylint: disable=g-import-not-at-top
   start = time.perf_counter()
-  compiled = step.lower(state, device_batch).compile()
+  with vit.cpu_query_blocks(False):  # the program an accelerator runs (one attention call)
+    compiled = step.lower(state, device_batch).compile()
   return {"compile_s": time.perf_counter() - start, "mesh": dict(mesh.shape),
           "gflop": common.flops(compiled) / 1e9, **common.memory(compiled)}
 

@@ -23,6 +23,7 @@ two layouts (the converters write the per-block one), `block_runs` says where ru
 """
 from __future__ import annotations
 
+import contextlib
 import math
 import re
 from typing import Any, Callable, Dict, List, Mapping, Optional, Sequence, Tuple
@@ -62,6 +63,22 @@ LAYERS = "layers"
 # On the CPU backend, unmasked attention with more queries than this runs in query blocks of
 # this many rows (`_query_blocked_attention`); 128 / 256 / 384 measured, 256 fastest.
 CPU_QUERY_BLOCK = 256
+_cpu_query_blocks = True  # read at trace time; `cpu_query_blocks` switches it
+
+
+@contextlib.contextmanager
+def cpu_query_blocks(enabled: bool):
+  """Within the block, programs traced on CPU use (or not) the query-blocked attention.
+
+  bench.train_memory compiles the train step on CPU to say what an accelerator must hold; it
+  turns the blocks off so that it compiles the accelerator's program (one attention call).
+  """
+  global _cpu_query_blocks
+  previous, _cpu_query_blocks = _cpu_query_blocks, enabled
+  try:
+    yield
+  finally:
+    _cpu_query_blocks = previous
 
 
 def dot_product_attention(q: Array, k: Array, v: Array, mask: Optional[Array] = None,
@@ -82,8 +99,8 @@ def dot_product_attention(q: Array, k: Array, v: Array, mask: Optional[Array] = 
   queries run in blocks (same result up to float rounding); every other case is one
   `jax.nn.dot_product_attention` call, so GPU and TPU keep their fused kernels.
   """
-  if (mask is None and implementation is None and q.shape[1] > CPU_QUERY_BLOCK
-      and jax.default_backend() == "cpu"):
+  if (_cpu_query_blocks and mask is None and implementation is None
+      and q.shape[1] > CPU_QUERY_BLOCK and jax.default_backend() == "cpu"):
     return _query_blocked_attention(q, k, v, CPU_QUERY_BLOCK)
   out = jax.nn.dot_product_attention(q, k, v, mask=mask, implementation=implementation)
   if mask is not None:

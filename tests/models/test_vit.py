@@ -244,3 +244,15 @@ def test_query_blocked_attention_matches_float64_and_its_gradient_the_one_pass(l
   one_pass = jax.jit(jax.grad(loss(jax.nn.dot_product_attention), argnums=(0, 1, 2)))(q, k, v)
   for a, b in zip(blocked, one_pass):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=2e-5)
+
+
+def test_cpu_query_blocks_switch_gives_the_one_call_program():
+  # bench.train_memory compiles the accelerator's program on CPU with the blocks off.
+  q = jnp.zeros((1, vit.CPU_QUERY_BLOCK + 1, 2, 4), jnp.float32)
+  # A fresh function per trace: JAX caches the trace of one function object.
+  has_loop = lambda: "scan" in str(jax.make_jaxpr(
+      lambda *a: vit.dot_product_attention(*a))(q, q, q))
+  assert has_loop()
+  with vit.cpu_query_blocks(False):
+    assert not has_loop()
+  assert has_loop()
