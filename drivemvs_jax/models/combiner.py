@@ -102,15 +102,12 @@ def masked_attention(q: Array, k: Array, v: Array, mask: Array,
   mask = jnp.broadcast_to(mask, (b, mask.shape[1], lq, k.shape[1]))
   if not query_chunk or lq <= query_chunk:
     return _masked_attention(q, k, v, mask, implementation)
-  n = -(-lq // query_chunk)
-  pad = n * query_chunk - lq  # padded query rows have no key: their output is 0, dropped below
-  q = jnp.pad(q, ((0, 0), (0, pad), (0, 0), (0, 0)))
-  mask = jnp.pad(mask, ((0, 0), (0, 0), (0, pad), (0, 0)))
-  q_chunks = jnp.moveaxis(q.reshape((b, n, query_chunk) + q.shape[2:]), 1, 0)
-  mask_chunks = jnp.moveaxis(mask.reshape(mask.shape[:2] + (n, query_chunk, -1)), 2, 0)
+  # Padded query rows have no key (mask padded with False): their output is 0, dropped.
+  q_chunks = vit.split_rows(q, 1, query_chunk)
+  mask_chunks = vit.split_rows(mask, 2, query_chunk)
   chunk = jax.checkpoint(lambda qm: _masked_attention(qm[0], k, v, qm[1], implementation))
   out = jax.lax.map(chunk, (q_chunks, mask_chunks))  # [n, B, chunk, heads, hd]
-  return jnp.moveaxis(out, 0, 1).reshape((b, n * query_chunk) + out.shape[3:])[:, :lq]
+  return vit.merge_rows(out, 1, lq)
 
 
 def _masked_attention(q: Array, k: Array, v: Array, mask: Array,

@@ -175,17 +175,19 @@ def _normalize_over_views(x: Array, view_valid: Array) -> Array:
   return x / jnp.where(m == 0.0, 1.0, m)
 
 
+def _clamped_norm(x: Array, eps: float) -> Array:
+  """max(||x||, eps) over the short last axis, keepdims (sums as adds: layers.sum_short_axis)."""
+  return jnp.maximum(jnp.sqrt(layers.sum_short_axis(x * x)), eps)[..., None]
+
+
 def _l2_normalize(x: Array, eps: float = NORMALIZE_EPS) -> Array:
   """torch.nn.functional.normalize: x / max(||x||, eps) over the last axis."""
-  norm = jnp.sqrt(layers.sum_short_axis(x * x))
-  return x / jnp.maximum(norm, eps)[..., None]
+  return x / _clamped_norm(x, eps)
 
 
 def _cosine_similarity(a: Array, b: Array, eps: float = COSINE_EPS) -> Array:
   """torch.nn.functional.cosine_similarity over the last axis (norms clamped to eps)."""
-  na = jnp.maximum(jnp.sqrt(layers.sum_short_axis(a * a)), eps)[..., None]
-  nb = jnp.maximum(jnp.sqrt(layers.sum_short_axis(b * b)), eps)[..., None]
-  return layers.sum_short_axis((a / na) * (b / nb))
+  return layers.sum_short_axis((a / _clamped_norm(a, eps)) * (b / _clamped_norm(b, eps)))
 
 
 _sample_bilinear_bn = jax.vmap(jax.vmap(warp.bilinear_sample))  # [B,N,h,w,C], [B,N,h,w,2]

@@ -587,6 +587,15 @@ class FeatureFusionBlock(nn.Module):
     return Conv(self.features, 1, 1, 0, name="out_conv", **kw)(out)
 
 
+def _chain_short_axis(x: Array, axis: int, combine: Callable[[Array, Array], Array]) -> Array:
+  """Folds `combine` over the entries of `axis`, in index order."""
+  axis = axis % x.ndim
+  out = jax.lax.index_in_dim(x, 0, axis, keepdims=False)
+  for i in range(1, x.shape[axis]):
+    out = combine(out, jax.lax.index_in_dim(x, i, axis, keepdims=False))
+  return out
+
+
 def sum_short_axis(x: Array, axis: int = -1) -> Array:
   """Sum over a short axis (a few to a few tens of entries) written as a chain of adds.
 
@@ -596,20 +605,12 @@ def sum_short_axis(x: Array, axis: int = -1) -> Array:
   (the cost volume's 16-channel dot product at N=7: 0.97 s of a 3.9 s volume; measured in
   bench, docs/DECISIONS.md). On GPU and TPU the chain fuses into one loop like the reduction.
   """
-  axis = axis % x.ndim
-  total = jax.lax.index_in_dim(x, 0, axis, keepdims=False)
-  for i in range(1, x.shape[axis]):
-    total = total + jax.lax.index_in_dim(x, i, axis, keepdims=False)
-  return total
+  return _chain_short_axis(x, axis, jnp.add)
 
 
 def max_short_axis(x: Array, axis: int = -1) -> Array:
   """`jnp.max(x, axis)` over a short axis as a chain of maximums (see `sum_short_axis`)."""
-  axis = axis % x.ndim
-  out = jax.lax.index_in_dim(x, 0, axis, keepdims=False)
-  for i in range(1, x.shape[axis]):
-    out = jnp.maximum(out, jax.lax.index_in_dim(x, i, axis, keepdims=False))
-  return out
+  return _chain_short_axis(x, axis, jnp.maximum)
 
 
 def leaky_relu_001(x: Array) -> Array:

@@ -110,6 +110,24 @@ def dot_product_attention(q: Array, k: Array, v: Array, mask: Optional[Array] = 
   return out
 
 
+def split_rows(x: Array, axis: int, block: int) -> Array:
+  """x with L rows on `axis` -> [ceil(L / block), ...] blocks of `block` rows (leading axis),
+  the last one zero-padded (False for bool)."""
+  n = -(-x.shape[axis] // block)
+  pad = [(0, 0)] * x.ndim
+  pad[axis] = (0, n * block - x.shape[axis])
+  x = jnp.pad(x, pad)
+  return jnp.moveaxis(x.reshape(x.shape[:axis] + (n, block) + x.shape[axis + 1:]), axis, 0)
+
+
+def merge_rows(blocks: Array, axis: int, length: int) -> Array:
+  """Inverse of `split_rows` for `lax.map`'s outputs [n, ..., block, ...]: the first `length`
+  rows on `axis` (an axis of one block)."""
+  x = jnp.moveaxis(blocks, 0, axis)
+  return jax.lax.slice_in_dim(x.reshape(x.shape[:axis] + (-1,) + x.shape[axis + 2:]), 0,
+                              length, axis=axis)
+
+
 def _query_blocked_attention(q: Array, k: Array, v: Array, block: int) -> Array:
   """Unmasked attention with the queries in blocks of `block` rows, one after the other.
 
@@ -117,14 +135,10 @@ def _query_blocked_attention(q: Array, k: Array, v: Array, block: int) -> Array:
   [B, heads, Lq, Lk] logits, which at Lq = Lk = 1201 (640x480, 12 heads) is 69 MB and leaves
   the caches on every pass; per block of 256 queries it is 15 MB. Measured on a stack of 4
   ViT-B blocks at L = 1201: 1.27 s vs 1.67 s (docs/DECISIONS.md). q [B, Lq, heads, hd],
-  k / v [B, Lk, heads, hd] -> [B, Lq, heads, hd].
+  k / v [B, Lk, heads, hd] -> [B, Lq, heads, hd]. Padded query rows are dropped.
   """
-  b, lq = q.shape[:2]
-  n = -(-lq // block)
-  q = jnp.pad(q, ((0, 0), (0, n * block - lq), (0, 0), (0, 0)))  # padded rows are dropped
-  q_blocks = jnp.moveaxis(q.reshape((b, n, block) + q.shape[2:]), 1, 0)
-  out = jax.lax.map(lambda qb: jax.nn.dot_product_attention(qb, k, v), q_blocks)
-  return jnp.moveaxis(out, 0, 1).reshape((b, n * block) + out.shape[3:])[:, :lq]
+  out = jax.lax.map(lambda qb: jax.nn.dot_product_attention(qb, k, v), split_rows(q, 1, block))
+  return merge_rows(out, 1, q.shape[1])
 
 
 def layer_norm(name: str, dtype: Dtype, param_dtype: Dtype) -> nn.LayerNorm:

@@ -227,7 +227,8 @@ def _np_attention(q, k, v):
   return np.einsum("bhqk,bkhd->bqhd", weights, v)
 
 
-@pytest.mark.parametrize("lq,lk", [(2 * vit.CPU_QUERY_BLOCK + 37, 300), (vit.CPU_QUERY_BLOCK + 1, 7)])
+@pytest.mark.parametrize("lq,lk", [(2 * vit.CPU_QUERY_BLOCK + 37, 300),
+                                   (vit.CPU_QUERY_BLOCK + 1, 7)])
 def test_query_blocked_attention_matches_float64_and_its_gradient_the_one_pass(lq, lk):
   # On this (CPU) backend Lq > CPU_QUERY_BLOCK takes the blocked path: a last block that is
   # mostly padding and keys fewer than the block must give the same rows as one pass.
