@@ -18,7 +18,9 @@ GPU (the accelerator budgets add up to 7.5 minutes, start-up excluded).
            them, the CPU preset two) on this backend. On GPU / TPU under
            `jax_default_matmul_precision='highest'`: their default f32 products run as TF32 /
            bf16 passes, whose ~1e-3 relative error is ten times the vectors' tolerances; CPU
-           products are exact f32 at the default. Any failing row makes the exit status 1.
+           products are exact f32 at the default. Then the two full-model files (the CPU
+           preset: MVSAnywhere's) with the model in bfloat16, their outputs' error statistics
+           within `tools/parity_bf16.py`'s BF16_TOL. Any failing row makes the exit status 1.
   forward  latency (median after warm-up) of `mvsanywhere` and `full` at 640x480, N = 2 and
            7 sources, T = 1 and 4 frames, float32 and bfloat16, with the model FLOPs (matrix
            products and convolutions of the traced forward, loops counted as they run) per
@@ -81,6 +83,7 @@ class Preset:
   dtypes: tuple[str, ...]
   train: tuple[tuple[str, Callable[[], Any]], ...]   # (label, config factory)
   parity_files: tuple[str, ...] | None     # None: every file the parity tool runs
+  bf16_parity_files: tuple[str, ...]       # full-model files also run in bfloat16
   peak_n: int
   repeats: int
   budgets: dict[str, float]
@@ -110,12 +113,15 @@ PRESETS = {
         variants=(("mvsanywhere", "mvsanywhere"), ("full", "full")), sources=(2, 7),
         frames=(1, 4), dtypes=("float32", "bfloat16"),
         train=(("tiny", _tiny_config), ("full", _full_config)), parity_files=None,
+        bf16_parity_files=("full_model_public.safetensors",
+                           "release_full_model_public.safetensors"),
         peak_n=8192, repeats=5,
-        budgets={"peak": 20, "parity": 90, "forward": 170, "train": 150}),
+        budgets={"peak": 20, "parity": 110, "forward": 170, "train": 150}),
     "cpu": Preset(
         name="cpu", image_hw=(64, 96), variants=(("full", "test"),), sources=(2,),
         frames=(1, 2), dtypes=("float32", "bfloat16"), train=(("test", _test_config),),
         parity_files=("cost_volume_public.safetensors", "matching_encoder_public.safetensors"),
+        bf16_parity_files=("full_model_public.safetensors",),
         peak_n=512, repeats=2,
         budgets={"peak": 20, "parity": 30, "forward": 45, "train": 90}),
 }
@@ -197,6 +203,25 @@ def parity_row(path: pathlib.Path, precision: str, failures: list[str]) -> dict[
                     f" (precision {precision})"}
 
 
+def bf16_parity_row(path: pathlib.Path, failures: list[str]) -> dict[str, Any]:
+  """A full-model file with the model in bfloat16 (`tools/parity_bf16.py`: the outputs' error
+  statistics against the float32 reference, within `BF16_TOL`)."""
+  from drivemvs_jax.tools import parity  # pylint: disable=g-import-not-at-top
+  from drivemvs_jax.tools import parity_bf16  # pylint: disable=g-import-not-at-top
+  title, checks = parity_bf16.file_checks(path)
+  passed = sum(c.passed for c in checks)
+  ok = passed == len(checks) and checks
+  if not ok:
+    failures.append(parity.format_table(title, checks))
+  worst = max((c.max_abs / float(c.tol.rsplit("<=", 1)[1]) for c in checks), default=0.0)
+  bad = [c.name for c in checks if not c.passed]
+  return {"dtype": "bfloat16", "checks_passed": passed, "checks": len(checks),
+          "passed": bool(ok), "precision": "default",
+          "result": (f"PASS {passed}/{len(checks)}" if ok else
+                     f"FAIL {passed}/{len(checks)}: {', '.join(bad[:3])}") +
+                    f" (worst statistic {100 * worst:.0f}% of its bound)"}
+
+
 def forward_fields(variant: str, image_hw, sources: int, frames: int, dtype: str,
                    repeats: int, peaks: dict[str, float]) -> dict[str, Any]:
   row = bench_main.forward_row(variant, image_hw, sources, frames, dtype, repeats,
@@ -256,14 +281,22 @@ def run_check(preset: Preset, sections: Sequence[str], budgets: dict[str, float]
 
   if "parity" in sections:
     sec = section("parity")
-    for path in parity_files(preset):
+    jobs = [("float32", path) for path in parity_files(preset)]
+    # The bfloat16 rows right after the float32 rows of the same files (the full models come
+    # first): within the budget they are what follows.
+    after = max((i + 1 for i, (_, p) in enumerate(jobs) if p.name in preset.bf16_parity_files),
+                default=len(jobs))
+    jobs[after:after] = [("bfloat16", VECTORS / n) for n in preset.bf16_parity_files]
+    for dtype, path in jobs:
       case = path.name.replace("_public.safetensors", "")
-      row = sec.run(case, lambda path=path: parity_row(path, precision,
-                                                       results["parity_failures"]),
-                    dtype="float32")
+      if dtype == "float32":
+        fn = lambda path=path: parity_row(path, precision, results["parity_failures"])
+      else:
+        fn = lambda path=path: bf16_parity_row(path, results["parity_failures"])
+      row = sec.run(case, fn, dtype=dtype)
       if row is not None and "passed" not in row:   # the file did not load or run
         row["passed"] = False
-        results["parity_failures"].append(f"== {path}: {row['result']}")
+        results["parity_failures"].append(f"== {path} ({dtype}): {row['result']}")
     if "memory" in sections:
       memory_row(rows, "after parity")
 

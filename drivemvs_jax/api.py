@@ -676,7 +676,10 @@ def load(path: str | os.PathLike, step: int | None = None,
   `config` (optional) sets the data and evaluation sections (input size, T, N, range rules);
   the model comes from the folder's `config.json` (as `eval.py` does), or is `model_config`
   when given (the folder's model with settings the weights do not fix changed, e.g.
-  `dtype='bfloat16'`: what `predict --config.model.dtype=bfloat16` passes).
+  `dtype='bfloat16'`: what `predict --config.model.dtype=bfloat16` passes). The compute dtype
+  is then `config.eval.dtype`'s (`evaluate.inference_model_config`): 'auto' (the default)
+  runs bfloat16 on a GPU or TPU and the model's own dtype on CPU; 'float32' or 'bfloat16'
+  forces one.
   """
   from drivemvs_jax import eval as evaluate  # pylint: disable=g-import-not-at-top
   from drivemvs_jax.convert import export  # pylint: disable=g-import-not-at-top
@@ -694,6 +697,10 @@ def load(path: str | os.PathLike, step: int | None = None,
   config = evaluate.with_defaults(config if config is not None else run_config)
   if model_config is None:
     model_config = evaluate.run_model_config(folder, config)
+  try:
+    model_config = evaluate.inference_model_config(model_config, config)
+  except evaluate.EvalConfigError as e:
+    raise InputError(str(e)) from None
   variables = evaluate.load_variables(folder, step)
   name = paths.display_name(path) + (f"@{step}" if step is not None else "")
   return DepthModel(model_config, variables, config, name, folder, step)

@@ -36,6 +36,9 @@ How it runs
   device per call), else the most local devices that divide `--batch_size`; a batch is padded
   to a multiple of N. On a one-device machine nothing changes; `--devices 1` keeps one device.
   Baselines ignore it. `predict.json` records the `devices` and `batch_size` that ran.
+* The model computes in bfloat16 on a GPU or TPU and in its run's `model.dtype` on CPU
+  (`eval.dtype='auto'`; `--config.eval.dtype=float32` or `bfloat16` forces one; the
+  parameters stay float32); `predict.json` records it as `model_dtype`.
 * A frame that appears in several windows gets `combine='mean'`: the geometric mean of its
   predictions (mean in log depth, so scale errors average symmetrically), or `'last'`: the
   prediction of the latest window that holds it (the most future context). A frame is written

@@ -66,7 +66,8 @@ def test_check_runs_on_cpu_and_prints_one_consistent_table(tmp_path):
   peaks = results["peaks"]
   assert [r["dtype"] for r in by_section["peak"]] == ["float32", "bfloat16"]
   assert all(peaks[d] > 0 and math.isfinite(peaks[d]) for d in ("float32", "bfloat16"))
-  # Parity: every file that ran passed all its rows.
+  # Parity: every file that ran passed all its rows; the full model in bfloat16 is a row.
+  assert [r["case"] for r in by_section["parity"] if r["dtype"] == "bfloat16"] == ["full_model"]
   for r in measured("parity"):
     assert r["passed"] and r["checks_passed"] == r["checks"] > 0
     assert r["result"].startswith("PASS")

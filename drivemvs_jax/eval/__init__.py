@@ -22,12 +22,12 @@ One module per concern; this package re-exports their public names:
 from drivemvs_jax.eval.command import main
 from drivemvs_jax.eval.config import (CROPS, KITTI_GT, KITTI_LINES, SYNTHETIC_GT_VIEWS,
                                       EvalConfigError, check_devices, check_eval_config,
-                                      default_eval_config, eval_config, load_config_file,
-                                      with_defaults)
+                                      default_eval_config, eval_config, inference_dtype,
+                                      load_config_file, with_defaults)
 from drivemvs_jax.eval.degraded import DEGRADED_READER, DegradedLidarSequence
 from drivemvs_jax.eval.predictors import (DataParallelStep, ModelPredictor, Predictor,
                                           build_model_predictor, build_predictors,
-                                          load_variables, make_eval_step, resolve_devices,
+                                          inference_model_config, load_variables, make_eval_step, resolve_devices,
                                           run_model_config)
 from drivemvs_jax.eval.prompts import (SuitePromptMode, blind_reference, no_prompts,
                                        prepare_batch, recompute_depth_range, with_prompt_mode)
@@ -45,6 +45,7 @@ __all__ = [
     "SYNTHETIC_GT_VIEWS", "Setting", "SuitePromptMode", "blind_reference",
     "build_model_predictor", "build_predictors", "check_devices", "check_eval_config",
     "comparison_table", "crop_mask", "default_eval_config", "eval_config", "evaluate_setting",
+    "inference_dtype", "inference_model_config",
     "load_config_file", "load_variables", "main", "make_eval_step", "no_prompts",
     "prepare_batch", "recompute_depth_range", "resolve_devices", "run_evaluation",
     "run_model_config", "scored_gt", "suite_key", "suite_protocol", "suite_settings",

@@ -8,7 +8,8 @@ prompts when the clip has any, else the pose heuristic | 'prompt' | 'heuristic' 
 | 'mvsanywhere': the model's in-graph pose heuristic | 'release': the model's in-graph release
 rule, the release's own per-clip 0.002/0.998 quantiles of the reference and transferred prompts;
 `drivemvs_jax.data.depth_ranges`),
-np_radius (2 px), tae_release_tolerance (0.25), num_refinement_steps, output_keys, tae, seed,
+dtype ('auto': bfloat16 on GPU/TPU, the run's model.dtype on CPU | 'float32' | 'bfloat16': what
+the model computes in; `inference_dtype`), np_radius (2 px), tae_release_tolerance (0.25), num_refinement_steps, output_keys, tae, seed,
 sweep_base, beams_sweep, occlusion_sweep, synthetic.{num_sequences, num_frames, render_hw,
 beams, gt ('dense' | 'lidar64')}, clips_dir, clips_beams, clips_prompt, clips_gt,
 clips_source_beams, kitti_root, kitti_split, kitti_lines (64 | 32 | 16 | 8: the prompt keeps
@@ -46,6 +47,10 @@ KITTI_GT = ("lidar", "annotated")
 KITTI_LINES = (64, 32, 16, 8)
 # `eval.crop`: the scoring rectangle (`scoring.CROPS`).
 CROPS = ("none", "garg", "eigen")
+# `eval.dtype`: what a model computes in when evaluated or run by `predict` (parameters stay
+# float32). 'auto': bfloat16 on a GPU or TPU (tools/parity_bf16.py and the README's bfloat16
+# rows measure what it costs), the run's own `model.dtype` on CPU (where bfloat16 is slower).
+EVAL_DTYPES = ("auto", "float32", "bfloat16")
 # Suites with a per-suite section (`eval.<suite>.image_hw` etc.).
 REAL_SUITES = ("kitti", "ddad", "waymo")
 
@@ -68,6 +73,7 @@ def default_eval_config() -> ml_collections.ConfigDict:
   c.suites = ("synthetic",)
   c.batch_size = 1
   c.devices = 0                     # local devices per batch; 0: the most that divide batch_size
+  c.dtype = "auto"                  # 'auto' (bf16 on GPU/TPU, model.dtype on CPU) | 'float32' | 'bfloat16'
   c.max_frames = 0
   c.num_pictures = 4
   c.prompt_mode = "both"            # 'both' | 'cur_only' | 'src_only' | 'none' | 'all'
@@ -153,6 +159,23 @@ def check_devices(value: Any, key: str = "eval.devices",
   return int(value)
 
 
+def inference_dtype(requested: Any, model_dtype: str, backend: str | None = None) -> str:
+  """The compute dtype of a model at evaluation / prediction (`eval.dtype`, EVAL_DTYPES).
+
+  'auto' is 'bfloat16' on an accelerator (`backend` other than 'cpu'; default
+  `jax.default_backend()`) and `model_dtype` (the run's `model.dtype`) on CPU; 'float32' and
+  'bfloat16' are themselves. EvalConfigError for anything else.
+  """
+  if isinstance(requested, bool) or requested not in EVAL_DTYPES:
+    raise EvalConfigError(f"eval.dtype={requested!r}: expected one of {', '.join(EVAL_DTYPES)}")
+  if requested != "auto":
+    return requested
+  if backend is None:
+    import jax  # pylint: disable=g-import-not-at-top
+    backend = jax.default_backend()
+  return model_dtype if backend == "cpu" else "bfloat16"
+
+
 def _choice(ecfg, key: str, allowed: tuple) -> None:
   value = ecfg[key]
   if isinstance(value, bool) or value not in allowed:
@@ -199,6 +222,7 @@ def check_eval_config(config: ml_collections.ConfigDict | None) -> ml_collection
   if not isinstance(tol, (int, float)) or not tol > 0:
     raise EvalConfigError(f"eval.tae_release_tolerance={tol!r}: expected a number > 0")
   check_devices(ecfg.devices)
+  _choice(ecfg, "dtype", EVAL_DTYPES)
   _choice(ecfg, "kitti_gt", KITTI_GT)
   _choice(ecfg, "kitti_lines", KITTI_LINES)
   _choice(ecfg, "crop", CROPS)

@@ -29,7 +29,7 @@ import numpy as np
 from drivemvs_jax import batch as batch_lib
 from drivemvs_jax import paths
 from drivemvs_jax.data import depth_ranges
-from drivemvs_jax.eval.config import EvalConfigError, check_devices, eval_config
+from drivemvs_jax.eval.config import EvalConfigError, check_devices, eval_config, inference_dtype
 
 _log = logging.getLogger(__name__)
 
@@ -225,6 +225,24 @@ def run_model_config(workdir: str | os.PathLike, config: ml_collections.ConfigDi
   return config.model
 
 
+def inference_model_config(model_config: ml_collections.ConfigDict,
+                           config: ml_collections.ConfigDict | None,
+                           backend: str | None = None) -> ml_collections.ConfigDict:
+  """`model_config` with the compute dtype `eval.dtype` asks for (`inference_dtype`: 'auto' is
+  bfloat16 on GPU/TPU and the run's own `model.dtype` on CPU); the same object when that is
+  already its dtype. What `eval.py`, `predict` and `drivemvs_jax.load` build their model from."""
+  dtype = inference_dtype(eval_config(config).dtype, model_config.get("dtype", "float32"),
+                          backend)
+  if model_config.get("dtype", "float32") == dtype:
+    return model_config
+  model_config = model_config.copy_and_resolve_references()
+  with model_config.unlocked():
+    model_config.dtype = dtype
+  _log.info("eval.dtype=%s: the model computes in %s (parameters float32)",
+            eval_config(config).dtype, dtype)
+  return model_config
+
+
 def build_model_predictor(workdir: str | os.PathLike, config: ml_collections.ConfigDict,
                           step: int | None = None, name: str | None = None) -> ModelPredictor:
   """`ModelPredictor` of a run's model (`run_model_config`) with the variables of `workdir`
@@ -237,7 +255,7 @@ def build_model_predictor(workdir: str | os.PathLike, config: ml_collections.Con
   if "model" in config and (json.loads(model_config.to_json()) !=
                             json.loads(config.model.to_json())):
     _log.info("%s: using the run's own model config (config.json), not --config's", workdir)
-  model = drivemvs.build_model(model_config)
+  model = drivemvs.build_model(inference_model_config(model_config, config))
   resolve_devices(eval_config(config).devices)  # a bad count fails before the variables load
   variables = load_variables(workdir, step)
   name = name or paths.display_name(workdir) + (f"@{step}" if step is not None else "")

@@ -4,6 +4,8 @@
     python -m drivemvs_jax.tools.parity tests/data/full_model_public.safetensors --as drivemvs \
         --prompts random
     python -m drivemvs_jax.tools.parity tests/data/release_full_model*_public.safetensors
+    python -m drivemvs_jax.tools.parity tests/data/full_model_public.safetensors \
+        tests/data/release_full_model*_public.safetensors --dtype bfloat16
 
 For each vector file (layout: /work/shared/vectors/README.md) the header metadata names the
 set (`dinov2`, `dpt_head`, `matching_encoder`, `cost_volume`, `full_model`) and the reduced
@@ -17,6 +19,10 @@ The DriveMVS release's full-model files (metadata `release`; sets `full_model`,
 `full_model_modes`, `full_model_n2`, whose weights are in the file their `params_file` names)
 run through the release form (`model.form="release"`) at the file's widths, in every prompt
 mode the file holds, at the release tolerances (`tools/parity_release.py`).
+
+`--dtype bfloat16` runs the full-model files (MVSAnywhere's and the release's) with the model
+computing in bfloat16 and bounds the error statistics of their outputs (`tools/parity_bf16.py`:
+`BF16_TOL`); a release weights file (matched by the glob above) has no checks of its own.
 
 `--as drivemvs` runs a full-model file through DriveMVS with every DriveMVS branch switched on
 (`variants.model_config("vectors_drivemvs")`: PACV, prompt encoder, TCC refinements, temporal
@@ -430,13 +436,18 @@ def convert_full_model(vf: common.VectorFile, as_drivemvs: bool = False, seed: i
 
 def run_full_model(vf: common.VectorFile, *, as_drivemvs: bool = False, prompts: str = "none",
                    variables: dict[str, Any] | None = None,
-                   converted: tuple[Any, Any, Any] | None = None) -> FullModelRun:
-  """Converts the weights (unless `converted` is given) and runs pass 0 + one refinement."""
+                   converted: tuple[Any, Any, Any] | None = None,
+                   dtype: str = "float32") -> FullModelRun:
+  """Converts the weights (unless `converted` is given) and runs pass 0 + one refinement,
+  computing in `dtype` (`model.dtype`; the parameters stay float32)."""
   if converted is None:
     converted = convert_full_model(vf, as_drivemvs)
   cfg, conv_vars, report = converted
   if variables is None:
     variables = conv_vars
+  if cfg.dtype != dtype:
+    cfg = cfg.copy_and_resolve_references()
+    cfg.dtype = dtype
   frozen = ml_collections.FrozenConfigDict(cfg)
   model, fn = _full_model_fn(_freeze(frozen), frozen, 1)
   batch = full_model_batch(vf, prompts)
@@ -746,6 +757,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                            "DriveMVS with every branch on at zero init")
   parser.add_argument("--prompts", choices=("none", "random"), default="none",
                       help="full_model files: prompts in the batch (none = all invalid)")
+  parser.add_argument("--dtype", choices=("float32", "bfloat16"), default="float32",
+                      help="bfloat16: run the full-model files with the model computing in "
+                           "bfloat16 and bound their outputs' error statistics "
+                           "(tools/parity_bf16.py)")
   parser.add_argument("--tol_scale", type=float, default=1.0,
                       help="multiply every tolerance (about 10x this port's float32 error on "
                            "XLA:CPU) by this, e.g. for GPU matmul precision; exact checks stay "
@@ -753,14 +768,23 @@ def main(argv: Sequence[str] | None = None) -> int:
   args = parser.parse_args(argv)
   if not args.tol_scale > 0:
     parser.error(f"--tol_scale must be > 0, found {args.tol_scale}")
+  if args.dtype == "bfloat16" and (args.as_model != "mvsanywhere" or args.prompts != "none"):
+    parser.error("--dtype bfloat16 runs the full-model files as they are: drop --as / --prompts")
   all_ok = True
   for path in args.files:
     try:
-      title, checks = file_checks(path, as_drivemvs=args.as_model == "drivemvs",
-                                  prompts=args.prompts, tol_scale=args.tol_scale)
+      if args.dtype == "bfloat16":
+        from drivemvs_jax.tools import parity_bf16  # pylint: disable=g-import-not-at-top
+        title, checks = parity_bf16.file_checks(path, tol_scale=args.tol_scale)
+      else:
+        title, checks = file_checks(path, as_drivemvs=args.as_model == "drivemvs",
+                                    prompts=args.prompts, tol_scale=args.tol_scale)
     except (OSError, KeyError, ValueError) as e:
       print(f"== {path}: ERROR {type(e).__name__}: {e}")
       all_ok = False
+      continue
+    if not checks:  # a weights file: what it holds is checked through its sample files
+      print(title + "\n")
       continue
     print(format_table(title, checks))
     print()

@@ -55,6 +55,9 @@ from drivemvs_jax.tools.parity import Check, Tol, compare, exact
 # Release sample sets (header `set`), with the weights file they name in `params_file`.
 SAMPLE_SETS = ("full_model", "full_model_modes", "full_model_n2")
 WEIGHTS_SET = "full_model_weights"
+# The title line of a weights file, which `file_checks` returns with no checks.
+WEIGHTS_ONLY = ("\n   weights only (no inputs): checked through the sample files that name it "
+                "in 'params_file'")
 DEPTH_RANGE_SET = "depth_range"  # `estimate_depth_range` alone (R.9.5), also run here
 # The component sets and the tests that check them.
 COMPONENT_TESTS = {
@@ -218,7 +221,8 @@ class ReleaseRun:
 
 def run_release(vf: common.VectorFile, mode: str = "both", *,
                 weights_file: Any = None, path: Any = None,
-                variables: dict[str, Any] | None = None) -> ReleaseRun:
+                variables: dict[str, Any] | None = None, dtype: str = "float32"
+                ) -> ReleaseRun:
   """Converts the file's weights (cached) and runs the release form on its inputs.
 
   Args:
@@ -227,6 +231,7 @@ def run_release(vf: common.VectorFile, mode: str = "both", *,
     weights_file: the weights file; default: the file's `params_file` next to `path`.
     path: where `vf` was read from (to find its weights file).
     variables: run these instead of the converted weights (e.g. a perturbed copy).
+    dtype: the model's compute dtype (`model.dtype`; the parameters stay float32).
   """
   cfg = release_model_config(vf)
   if weights_file is None:
@@ -234,6 +239,7 @@ def run_release(vf: common.VectorFile, mode: str = "both", *,
       raise ValueError("run_release: pass the sample file's path or weights_file")
     weights_file = weights_path(path, vf)
   converted, report = convert_weights(weights_file, cfg)
+  cfg.dtype = dtype  # after the conversion: its template and cache do not depend on it
   frozen = ml_collections.FrozenConfigDict(cfg)
   fn = _forward(parity._freeze(frozen), frozen)  # pylint: disable=protected-access
   batch = release_batch(vf, mode)
@@ -524,9 +530,8 @@ def file_checks(path: Any, vf: common.VectorFile | None = None, tol: Mapping[str
   name = vf.metadata.get("set")
   title = (f"== {path}: release set={name} ({vf.metadata.get('release')}) "
            f"variant={vf.metadata.get('variant')} seed={vf.metadata.get('seed')}")
-  if name == WEIGHTS_SET:
-    raise ValueError(f"{path}: a release weights file (no inputs); run the sample files that "
-                     "name it in 'params_file'")
+  if name == WEIGHTS_SET:  # nothing to run on its own: no checks, not a failure
+    return title + WEIGHTS_ONLY, []
   if name == DEPTH_RANGE_SET:
     return title + "\n   models.depth_range.release_depth_range", depth_range_checks(vf, tol)
   if name not in SAMPLE_SETS:
@@ -548,7 +553,7 @@ def file_checks(path: Any, vf: common.VectorFile | None = None, tol: Mapping[str
 
 
 __all__ = ["COMPONENT_TESTS", "DEPTH_RANGE_SET", "MODES", "ReleaseRun", "SAMPLE_SETS", "TOL",
-           "WEIGHTS_SET", "convert_weights", "cost_volume_views", "depth_range_checks",
+           "WEIGHTS_ONLY", "WEIGHTS_SET", "convert_weights", "cost_volume_views", "depth_range_checks",
            "file_checks", "file_modes", "is_release_file",
            "release_batch", "release_checks", "release_model_config", "run_release",
            "weights_path"]

@@ -345,6 +345,7 @@ def test_lidar64_gt_scores_only_at_the_pixels_of_the_full_sweep(tmp_path):
     ("prompt_mode", "sometimes", "both, cur_only, src_only, none or all"),
     ("depth_range", "lidar", "auto, prompt, heuristic, gt, fixed, mvsanywhere, release"),
     ("synthetic.gt", "sparse", "dense, lidar64"),
+    ("dtype", "float16", "auto, float32, bfloat16"),
 ])
 def test_bad_switch_values_are_one_line_errors(key, value, choices, tmp_path):
   cfg = evaluate.with_defaults(None)
@@ -505,3 +506,38 @@ def test_release_rule_rows_log_the_rule_and_no_host_range(config, tmp_path, clip
       assert np.isnan(float(r["d_max"]))
     else:  # the baseline still gets the host's range (the prompt rule)
       assert r["range_rule"] == "prompt" and float(r["d_min"]) < float(r["d_max"]), r
+
+
+# ------------------------------------------------------------------------------------------
+# Compute dtype at inference (eval.dtype)
+# ------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("requested,model_dtype,backend,expected", [
+    ("auto", "float32", "cpu", "float32"),      # CPU: the run's own dtype
+    ("auto", "bfloat16", "cpu", "bfloat16"),    # ... which predict's --config.model.dtype sets
+    ("auto", "float32", "gpu", "bfloat16"),     # accelerators: bfloat16
+    ("auto", "float32", "tpu", "bfloat16"),
+    ("float32", "bfloat16", "gpu", "float32"),  # an explicit value wins everywhere
+    ("bfloat16", "float32", "cpu", "bfloat16"),
+])
+def test_inference_dtype_is_bfloat16_on_accelerators_unless_asked(requested, model_dtype,
+                                                                   backend, expected):
+  assert evaluate.inference_dtype(requested, model_dtype, backend) == expected
+
+
+def test_inference_model_config_copies_only_when_the_dtype_changes():
+  from drivemvs_jax.models import variants  # pylint: disable=g-import-not-at-top
+  model_config = variants.model_config("test")
+  cfg = evaluate.with_defaults(None)
+  assert model_config.dtype == "float32" and cfg.eval.dtype == "auto"
+  assert evaluate.inference_model_config(model_config, cfg, backend="cpu") is model_config
+  on_gpu = evaluate.inference_model_config(model_config, cfg, backend="gpu")
+  assert on_gpu.dtype == "bfloat16" and model_config.dtype == "float32"
+  assert ({k: v for k, v in on_gpu.to_dict().items() if k != "dtype"}
+          == {k: v for k, v in model_config.to_dict().items() if k != "dtype"})
+  cfg.eval.dtype = "float32"
+  assert evaluate.inference_model_config(model_config, cfg, backend="gpu") is model_config
+  cfg.eval.dtype = "half"
+  with pytest.raises(evaluate.EvalConfigError, match=r"^eval.dtype='half': expected one of "):
+    evaluate.inference_model_config(model_config, cfg, backend="gpu")

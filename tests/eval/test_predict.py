@@ -364,6 +364,16 @@ def test_config_overrides_reach_the_model_built_from_the_workdir(workdir):
   assert json.loads(predict.build_config(str(workdir)).model.to_json())["dtype"] == "float32"
 
 
+def test_eval_dtype_sets_what_the_loaded_model_computes_in(workdir):
+  # eval.dtype (auto: bfloat16 on GPU/TPU, the run's dtype on CPU) reaches the model that
+  # predict and drivemvs_jax.load build, not the config's model section.
+  model, config = predict.build_predictor(str(workdir), None,
+                                          overrides=["--config.eval.dtype=bfloat16"])
+  assert model.model_config.dtype == "bfloat16" and config.model.dtype == "float32"
+  model, _ = predict.build_predictor(str(workdir), None)
+  assert model.model_config.dtype == "float32"  # CPU, auto: the run's own
+
+
 def test_eval_fit_override_works_on_a_run_saved_before_the_key(workdir, clip, tmp_path, capsys):
   run = json.loads((workdir / "config.json").read_text())
   assert run["data"].pop("eval_fit") == "resize"

@@ -146,9 +146,11 @@ def test_parity_tool_accepts_the_release_files(main_run, capsys):
   out = capsys.readouterr().out
   assert "PARITY PASSED" in out and "103/103 passed" in out and "135/135 passed" in out
   assert "49/49 passed" in out and "13/13 passed" in out
+  # The weights file has no checks of its own (a glob over the release files passes); a
+  # component set names the test that checks it and fails the run.
   assert parity.main([str(WEIGHTS), str(DATA / "release_cv_encoder_public.safetensors")]) == 1
   out = capsys.readouterr().out
-  assert "run the sample files that name it in 'params_file'" in out
+  assert "checked through the sample files that name it in 'params_file'" in out
   assert "checked by tests/models/test_release_cv_encoder.py" in out
 
 
