@@ -213,7 +213,7 @@ def bf16_parity_row(path: pathlib.Path, failures: list[str]) -> dict[str, Any]:
   ok = passed == len(checks) and checks
   if not ok:
     failures.append(parity.format_table(title, checks))
-  worst = max((c.max_abs / float(c.tol.rsplit("<=", 1)[1]) for c in checks), default=0.0)
+  worst = max((parity_bf16.bound_fraction(c) for c in checks), default=0.0)
   bad = [c.name for c in checks if not c.passed]
   return {"dtype": "bfloat16", "checks_passed": passed, "checks": len(checks),
           "passed": bool(ok), "precision": "default",

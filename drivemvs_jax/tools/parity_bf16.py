@@ -78,6 +78,11 @@ def _stat(name: str, shape, value: float, bound: float, what: str) -> Check:
                ok)
 
 
+def bound_fraction(check: Check) -> float:
+  """A statistic row's value as a fraction of its bound (the `<= bound` of its `tol`)."""
+  return check.max_abs / float(check.tol.rsplit("<=", 1)[1])
+
+
 def depth_checks(name: str, got: Any, ref: Any, tol: Bf16Tol) -> list[Check]:
   """Two rows: the mean and the 99th percentile of the relative depth error."""
   mean, p99 = relative_error_stats(got, ref)
@@ -172,5 +177,5 @@ def file_checks(path: Any, tol_scale: float = 1.0) -> tuple[str, list[Check]]:
   return title, mvsanywhere_checks(vf, tol)
 
 
-__all__ = ["BF16_TOL", "Bf16Tol", "DTYPE", "depth_checks", "file_checks", "mvsanywhere_checks",
+__all__ = ["BF16_TOL", "Bf16Tol", "DTYPE", "bound_fraction", "depth_checks", "file_checks", "mvsanywhere_checks",
            "probability_check", "relative_error_stats", "release_checks"]

@@ -21,6 +21,7 @@ def test_error_statistics_on_a_hand_built_case():
   tol = parity_bf16.Bf16Tol(mean_rel=0.02, p99_rel=0.05)
   rows = parity_bf16.depth_checks("d", got, ref, tol)
   assert [r.passed for r in rows] == [True, False]
+  assert [parity_bf16.bound_fraction(r) for r in rows] == pytest.approx([0.5, 2.0])
   got[0, 5, 5] = np.nan  # a non-finite output fails every statistic
   assert not any(r.passed for r in parity_bf16.depth_checks("d", got, ref, tol))
   sky = parity_bf16.probability_check("p", np.full(4, 0.51), np.full(4, 0.5),
