@@ -142,10 +142,26 @@ def absolute_log_cost(depth: Array, prompt: Array, valid: Array) -> Array:
       never used (also not in gradients).
     valid: bool, broadcastable.
   """
-  safe_depth = jnp.where(valid, depth, 1.0)
-  safe_prompt = jnp.where(valid, prompt, 1.0)
-  cost = jnp.abs(jnp.log(safe_depth) - jnp.log(safe_prompt))
-  return jnp.where(valid, cost, ABSENT_COST)
+  return log_cost_from_logs(safe_log(depth, valid), safe_log(prompt, valid), valid)
+
+
+def safe_log(x: Array, valid: Array) -> Array:
+  """log x where `valid`, else 0 (= log 1: no log of an invalid value, nor in gradients)."""
+  return jnp.log(jnp.where(valid, x, 1.0))
+
+
+def log_cost_from_logs(log_depth: Array, log_prompt: Array, valid: Array) -> Array:
+  """`absolute_log_cost` from `safe_log`s, bit for bit: the planes' loop takes the prompts'
+  logs, which do not change with the plane, from outside it (XLA:CPU recomputed them in every
+  iteration of the plane loop)."""
+  return jnp.where(valid, jnp.abs(log_depth - log_prompt), ABSENT_COST)
+
+
+def _plane_log(depth: Array, valid: Array) -> Array:
+  """`safe_log` of a plane depth [B] broadcast against `valid` [B, ...]: one log per plane,
+  not per pixel (log 1 = 0 exactly, so equal to `safe_log` of the broadcast depth)."""
+  log_d = jnp.log(depth).reshape(depth.shape + (1,) * (valid.ndim - depth.ndim))
+  return jnp.where(valid, log_d, 0.0)
 
 
 # ------------------------------------------------------------------------------------------
@@ -347,20 +363,26 @@ class CostVolume(nn.Module):
     valid_b = view_valid[:, :, None, None]
     K_b = src_K[:, :, None, None]  # [B, N, 1, 1, 3, 3]
     T_b = src_T_ref[:, :, None, None]  # [B, N, 1, 1, 4, 4]
+    # The prompts' logs do not depend on the plane: taken once, outside the planes' loop.
     if self.pacv:
       prompts = prompts.astype(f32)
       ref_prompt = prompts[:, 0]  # [B, h, w]
       ref_prompt_valid = ref_prompt > 0
+      log_ref_prompt = safe_log(ref_prompt, ref_prompt_valid)
       src_prompts = prompts[:, 1:, ..., None]  # [B, N, h, w, 1]
       if self.transfer:
         transferred_prompts = transferred_prompts.astype(f32)  # [B, N, h, w]
         transferred_valid = transferred_prompts > 0
+        log_transferred = safe_log(transferred_prompts, transferred_valid)
     if self.hints:
       hint_ref = prompts[:, 0].astype(f32)  # [B, h, w]
       hint_ref_valid = hint_ref > 0
       hint_src = (jnp.zeros((b, n, h, w), f32) if transferred_prompts is None
                   else transferred_prompts.astype(f32))  # [B, N, h, w]
       hint_src_valid = hint_src > 0
+      # The release clamps both depths at 1e-6 before the log.
+      log_hint_ref = safe_log(jnp.maximum(hint_ref, HINT_LOG_FLOOR), hint_ref_valid)
+      log_hint_src = safe_log(jnp.maximum(hint_src, HINT_LOG_FLOOR), hint_src_valid)
 
     def project_plane(depth: Array) -> tuple[Array, Array, Array]:
       """depth [B] -> points [B, 1, h, w, 3], uv [B, N, h, w, 2], z [B, N, h, w]."""
@@ -397,7 +419,8 @@ class CostVolume(nn.Module):
       out = _dense(hidden, fusion_rel)  # [B, N, h, w, 2]
       abs_in = None
       if self.pacv:
-        a_r = absolute_log_cost(depth[:, None, None], ref_prompt, ref_prompt_valid)
+        a_r = log_cost_from_logs(_plane_log(depth, ref_prompt_valid), log_ref_prompt,
+                                 ref_prompt_valid)
         sampled, inside = _sample_nearest_bn(src_prompts, uv)
         sampled = sampled[..., 0]
         src_valid = inside & (z > 0) & (sampled > 0)
@@ -408,8 +431,8 @@ class CostVolume(nn.Module):
             src_valid.astype(f32)], axis=-1)
         if self.transfer:
           # The transferred prompt is a depth in the reference camera, like the plane's.
-          a_t = absolute_log_cost(depth[:, None, None, None], transferred_prompts,
-                                  transferred_valid)
+          a_t = log_cost_from_logs(_plane_log(depth, transferred_valid), log_transferred,
+                                   transferred_valid)
           abs_in = jnp.concatenate(
               [abs_in, a_t[..., None], transferred_valid[..., None].astype(f32)], axis=-1)
         h_abs = abs_in
@@ -419,11 +442,11 @@ class CostVolume(nn.Module):
       mlp_out = out
       hint_in = hint_delta = None
       if self.hints:
-        # The release clamps both depths at 1e-6 before the log.
-        plane = jnp.maximum(depth, HINT_LOG_FLOOR)[:, None, None]  # [B, 1, 1]
-        c_r = absolute_log_cost(plane, jnp.maximum(hint_ref, HINT_LOG_FLOOR), hint_ref_valid)
-        c_t = absolute_log_cost(plane[:, None], jnp.maximum(hint_src, HINT_LOG_FLOOR),
-                                hint_src_valid)
+        plane = jnp.maximum(depth, HINT_LOG_FLOOR)  # [B]
+        c_r = log_cost_from_logs(_plane_log(plane, hint_ref_valid), log_hint_ref,
+                                 hint_ref_valid)
+        c_t = log_cost_from_logs(_plane_log(plane, hint_src_valid), log_hint_src,
+                                 hint_src_valid)
         bn = lambda x: jnp.broadcast_to(x[:, None], (b, n, h, w))
         hint_in = jnp.concatenate([
             out, jnp.stack([bn(c_r), bn(hint_ref_valid).astype(f32), c_t,

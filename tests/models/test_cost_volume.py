@@ -226,3 +226,21 @@ def test_full_model_pass0_encoder_and_cost_volume(path):
                                   np.asarray(aux["overall_mask"]).astype(np.float32),
                                   inter["pass0/overall_mask"]))
   parity_tool.assert_checks(f"{path.stem}: encoder and pass-0 cost volume", checks)
+
+
+def test_logs_taken_outside_the_plane_loop_equal_the_per_plane_cost_bit_for_bit():
+  # The plane loop reads the prompts' logs precomputed (cv.safe_log) and one log per plane
+  # (cv._plane_log): the absolute costs must be the per-pixel formula's exactly.
+  seed = 7
+  rng = np.random.default_rng(seed)
+  depth = rng.uniform(0.2, 90.0, (3,)).astype(np.float32)  # one plane per sample
+  prompt = np.where(rng.random((3, 2, 5, 6)) < 0.4, rng.uniform(0.5, 80.0, (3, 2, 5, 6)),
+                    0.0).astype(np.float32)
+  valid = prompt > 0
+  direct = cv.absolute_log_cost(depth[:, None, None, None], prompt, valid)
+  hoisted = cv.log_cost_from_logs(cv._plane_log(depth, valid),  # pylint: disable=protected-access
+                                  cv.safe_log(prompt, valid), valid)
+  np.testing.assert_array_equal(np.asarray(hoisted), np.asarray(direct), err_msg=f"seed {seed}")
+  expected = np.where(valid, np.abs(np.log(depth[:, None, None, None].astype(np.float64))
+                                    - np.log(np.where(valid, prompt, 1.0))), cv.ABSENT_COST)
+  np.testing.assert_allclose(np.asarray(direct), expected, rtol=0, atol=1e-6)
