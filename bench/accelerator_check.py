@@ -185,41 +185,39 @@ def parity_files(preset: Preset) -> list[pathlib.Path]:
   return out
 
 
+def _parity_fields(title: str, checks: list, dtype: str, precision: str, note: str,
+                   failures: list[str]) -> dict[str, Any]:
+  """The row of one parity file's checks (the failing table appended to `failures`)."""
+  from drivemvs_jax.tools import parity  # pylint: disable=g-import-not-at-top
+  passed = sum(c.passed for c in checks)
+  ok = passed == len(checks) and checks
+  if not ok:
+    failures.append(parity.format_table(title, checks))
+  bad = [c.name for c in checks if not c.passed]
+  return {"dtype": dtype, "checks_passed": passed, "checks": len(checks), "passed": bool(ok),
+          "precision": precision,
+          "result": (f"PASS {passed}/{len(checks)}" if ok else
+                     f"FAIL {passed}/{len(checks)}: {', '.join(bad[:3])}") + f" ({note})"}
+
+
 def parity_row(path: pathlib.Path, precision: str, failures: list[str]) -> dict[str, Any]:
   from drivemvs_jax.tools import parity  # pylint: disable=g-import-not-at-top
   context = (contextlib.nullcontext() if precision == "default"
              else jax.default_matmul_precision(precision))
   with context:
     title, checks = parity.file_checks(path)
-  passed = sum(c.passed for c in checks)
-  ok = passed == len(checks) and checks
-  if not ok:
-    failures.append(parity.format_table(title, checks))
-  bad = [c.name for c in checks if not c.passed]
-  return {"dtype": "float32", "checks_passed": passed, "checks": len(checks), "passed": bool(ok),
-          "precision": precision,
-          "result": (f"PASS {passed}/{len(checks)}" if ok else
-                     f"FAIL {passed}/{len(checks)}: {', '.join(bad[:3])}") +
-                    f" (precision {precision})"}
+  return _parity_fields(title, checks, "float32", precision, f"precision {precision}",
+                        failures)
 
 
 def bf16_parity_row(path: pathlib.Path, failures: list[str]) -> dict[str, Any]:
   """A full-model file with the model in bfloat16 (`tools/parity_bf16.py`: the outputs' error
   statistics against the float32 reference, within `BF16_TOL`)."""
-  from drivemvs_jax.tools import parity  # pylint: disable=g-import-not-at-top
   from drivemvs_jax.tools import parity_bf16  # pylint: disable=g-import-not-at-top
   title, checks = parity_bf16.file_checks(path)
-  passed = sum(c.passed for c in checks)
-  ok = passed == len(checks) and checks
-  if not ok:
-    failures.append(parity.format_table(title, checks))
   worst = max((parity_bf16.bound_fraction(c) for c in checks), default=0.0)
-  bad = [c.name for c in checks if not c.passed]
-  return {"dtype": "bfloat16", "checks_passed": passed, "checks": len(checks),
-          "passed": bool(ok), "precision": "default",
-          "result": (f"PASS {passed}/{len(checks)}" if ok else
-                     f"FAIL {passed}/{len(checks)}: {', '.join(bad[:3])}") +
-                    f" (worst statistic {100 * worst:.0f}% of its bound)"}
+  return _parity_fields(title, checks, "bfloat16", "default",
+                        f"worst statistic {100 * worst:.0f}% of its bound", failures)
 
 
 def forward_fields(variant: str, image_hw, sources: int, frames: int, dtype: str,

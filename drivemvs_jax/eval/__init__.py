@@ -27,8 +27,8 @@ from drivemvs_jax.eval.config import (CROPS, KITTI_GT, KITTI_LINES, SYNTHETIC_GT
 from drivemvs_jax.eval.degraded import DEGRADED_READER, DegradedLidarSequence
 from drivemvs_jax.eval.predictors import (DataParallelStep, ModelPredictor, Predictor,
                                           build_model_predictor, build_predictors,
-                                          inference_model_config, load_variables, make_eval_step, resolve_devices,
-                                          run_model_config)
+                                          inference_model_config, load_variables,
+                                          make_eval_step, resolve_devices, run_model_config)
 from drivemvs_jax.eval.prompts import (SuitePromptMode, blind_reference, no_prompts,
                                        prepare_batch, recompute_depth_range, with_prompt_mode)
 from drivemvs_jax.eval.report import comparison_table, suite_key

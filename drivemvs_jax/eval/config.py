@@ -9,11 +9,11 @@ prompts when the clip has any, else the pose heuristic | 'prompt' | 'heuristic' 
 rule, the release's own per-clip 0.002/0.998 quantiles of the reference and transferred prompts;
 `drivemvs_jax.data.depth_ranges`),
 dtype ('auto': bfloat16 on GPU/TPU, the run's model.dtype on CPU | 'float32' | 'bfloat16': what
-the model computes in; `inference_dtype`), np_radius (2 px), tae_release_tolerance (0.25), num_refinement_steps, output_keys, tae, seed,
-sweep_base, beams_sweep, occlusion_sweep, synthetic.{num_sequences, num_frames, render_hw,
-beams, gt ('dense' | 'lidar64')}, clips_dir, clips_beams, clips_prompt, clips_gt,
-clips_source_beams, kitti_root, kitti_split, kitti_lines (64 | 32 | 16 | 8: the prompt keeps
-every 64/lines-th ring), kitti_gt ('lidar' | 'annotated'), kitti_annotated_root, ddad_root,
+the model computes in; `inference_dtype`), np_radius (2 px), tae_release_tolerance (0.25),
+num_refinement_steps, output_keys, tae, seed, sweep_base, beams_sweep, occlusion_sweep,
+synthetic.{num_sequences, num_frames, render_hw, beams, gt ('dense' | 'lidar64')}, clips_dir,
+clips_beams, clips_prompt, clips_gt, clips_source_beams, kitti_root, kitti_split, kitti_lines
+(64 | 32 | 16 | 8: the prompt keeps every 64/lines-th ring), kitti_gt ('lidar' | 'annotated'), kitti_annotated_root, ddad_root,
 ddad_beams, waymo_root, waymo_beams, `kitti` / `ddad` / `waymo`.{image_hw, num_sources,
 frames_per_clip} (per-suite input size, N and T; 0 = the data config's; defaults in
 `suites.py`), crop ('none' | 'garg' | 'eigen': scoring rectangle), max_depth (-1: the suite's
@@ -73,7 +73,7 @@ def default_eval_config() -> ml_collections.ConfigDict:
   c.suites = ("synthetic",)
   c.batch_size = 1
   c.devices = 0                     # local devices per batch; 0: the most that divide batch_size
-  c.dtype = "auto"                  # 'auto' (bf16 on GPU/TPU, model.dtype on CPU) | 'float32' | 'bfloat16'
+  c.dtype = "auto"                  # 'auto' | 'float32' | 'bfloat16' (EVAL_DTYPES)
   c.max_frames = 0
   c.num_pictures = 4
   c.prompt_mode = "both"            # 'both' | 'cur_only' | 'src_only' | 'none' | 'all'

@@ -29,7 +29,8 @@ import numpy as np
 from drivemvs_jax import batch as batch_lib
 from drivemvs_jax import paths
 from drivemvs_jax.data import depth_ranges
-from drivemvs_jax.eval.config import EvalConfigError, check_devices, eval_config, inference_dtype
+from drivemvs_jax.eval.config import (EvalConfigError, check_devices, eval_config,
+                                      inference_dtype)
 
 _log = logging.getLogger(__name__)
 
@@ -231,15 +232,15 @@ def inference_model_config(model_config: ml_collections.ConfigDict,
   """`model_config` with the compute dtype `eval.dtype` asks for (`inference_dtype`: 'auto' is
   bfloat16 on GPU/TPU and the run's own `model.dtype` on CPU); the same object when that is
   already its dtype. What `eval.py`, `predict` and `drivemvs_jax.load` build their model from."""
-  dtype = inference_dtype(eval_config(config).dtype, model_config.get("dtype", "float32"),
-                          backend)
-  if model_config.get("dtype", "float32") == dtype:
+  requested = eval_config(config).dtype
+  own = model_config.get("dtype", "float32")
+  dtype = inference_dtype(requested, own, backend)
+  if own == dtype:
     return model_config
   model_config = model_config.copy_and_resolve_references()
   with model_config.unlocked():
     model_config.dtype = dtype
-  _log.info("eval.dtype=%s: the model computes in %s (parameters float32)",
-            eval_config(config).dtype, dtype)
+  _log.info("eval.dtype=%s: the model computes in %s (parameters float32)", requested, dtype)
   return model_config
 
 

@@ -177,5 +177,5 @@ def file_checks(path: Any, tol_scale: float = 1.0) -> tuple[str, list[Check]]:
   return title, mvsanywhere_checks(vf, tol)
 
 
-__all__ = ["BF16_TOL", "Bf16Tol", "DTYPE", "bound_fraction", "depth_checks", "file_checks", "mvsanywhere_checks",
-           "probability_check", "relative_error_stats", "release_checks"]
+__all__ = ["BF16_TOL", "Bf16Tol", "DTYPE", "bound_fraction", "depth_checks", "file_checks",
+           "mvsanywhere_checks", "probability_check", "relative_error_stats", "release_checks"]

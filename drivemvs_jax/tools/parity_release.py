@@ -553,7 +553,8 @@ def file_checks(path: Any, vf: common.VectorFile | None = None, tol: Mapping[str
 
 
 __all__ = ["COMPONENT_TESTS", "DEPTH_RANGE_SET", "MODES", "ReleaseRun", "SAMPLE_SETS", "TOL",
-           "WEIGHTS_ONLY", "WEIGHTS_SET", "convert_weights", "cost_volume_views", "depth_range_checks",
+           "WEIGHTS_ONLY", "WEIGHTS_SET", "convert_weights", "cost_volume_views",
+           "depth_range_checks",
            "file_checks", "file_modes", "is_release_file",
            "release_batch", "release_checks", "release_model_config", "run_release",
            "weights_path"]
