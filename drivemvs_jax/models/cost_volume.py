@@ -227,16 +227,16 @@ class _DenseParams(nn.Module):
 
   @nn.compact
   def __call__(self) -> tuple[Array, Array | None]:
-    kernel = self.param("kernel", layers.partitioned(self.kernel_init, None),
-                        (self.in_features, self.features), jnp.float32)
-    bias = (self.param("bias", nn.initializers.zeros_init(), (self.features,), jnp.float32)
-            if self.use_bias else None)
+    kernel = layers.declare_param(self, "kernel", layers.partitioned(self.kernel_init, None),
+                                  (self.in_features, self.features), jnp.float32)
+    bias = (layers.declare_param(self, "bias", nn.initializers.zeros_init(), (self.features,),
+                                 jnp.float32) if self.use_bias else None)
     return kernel, bias
 
 
 def _dense(x: Array, params: tuple[Array, Array | None]) -> Array:
   kernel, bias = params
-  y = jnp.einsum("...i,io->...o", x, kernel)
+  y = layers.matmul_last_axis(x, kernel)
   return y if bias is None else y + bias
 
 

@@ -22,6 +22,7 @@ from __future__ import annotations
 import math
 from typing import Any, Callable, Optional, Sequence, Tuple, Union
 
+from flax import errors as flax_errors
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -91,6 +92,34 @@ def partitioned(init: Initializer, axes: Optional[Sequence[Optional[str]]]) -> I
   if axes is None:
     return init
   return nn.with_logical_partitioning(init, tuple(axes))
+
+
+def matmul_last_axis(x: Array, kernel: Array) -> Array:
+  """x [..., I] @ kernel [I, O] -> [..., O]: one `dot_general` over x's last axis.
+
+  What `jnp.einsum("...i,io->...o", ...)` lowers to, without einsum's per-call contraction-path
+  search while tracing (~3 ms a call, a few hundred calls in the full model).
+  """
+  return jax.lax.dot_general(x, kernel, (((x.ndim - 1,), (0,)), ((), ())))
+
+
+def declare_param(module: nn.Module, name: str, init_fn: Initializer, shape: Sequence[int],
+                  dtype: Dtype) -> Array:
+  """`module.param(name, init_fn, shape, dtype)`, but an existing parameter is read directly.
+
+  When the parameter exists (apply), Flax's `param` re-checks its shape by tracing `init_fn`
+  under `jax.eval_shape` on every call: a few ms of tracing per parameter (a truncated-normal
+  initialiser is dozens of ops), which was about a third of tracing a whole model's forward.
+  Here the stored shape is compared with `shape` directly (the same check, the same error).
+  Creating a parameter (init, or a mutable "params" collection without it) is Flax's `param`.
+  """
+  shape = tuple(int(s) for s in shape)
+  if not module.has_variable("params", name):
+    return module.param(name, init_fn, shape, dtype)
+  value = nn.meta.unbox(module.get_variable("params", name))
+  if np.shape(value) != shape:
+    raise flax_errors.ScopeParamShapeError(name, module.scope.path_text, np.shape(value), shape)
+  return value
 
 
 # ----------------------------------------------------------------------------------------------
@@ -420,8 +449,8 @@ class Conv(nn.Module):
               else tuple(self.kernel_size))
     sh, sw = (self.strides, self.strides) if isinstance(self.strides, int) else tuple(self.strides)
     in_ch = x.shape[-1]
-    kernel = self.param("kernel", partitioned(self.kernel_init, self.kernel_axes),
-                        (kh, kw, in_ch, self.features), self.param_dtype)
+    kernel = declare_param(self, "kernel", partitioned(self.kernel_init, self.kernel_axes),
+                           (kh, kw, in_ch, self.features), self.param_dtype)
     lead = x.shape[:-3]
     x = x.reshape((-1,) + x.shape[-3:]).astype(self.dtype)
     pads = _normalize_padding(self.padding)
@@ -435,8 +464,8 @@ class Conv(nn.Module):
         dimension_numbers=("NHWC", "HWIO", "NHWC"))
     if self.use_bias:
       axes = None if self.kernel_axes is None else (self.kernel_axes[-1],)
-      bias = self.param("bias", partitioned(self.bias_init, axes), (self.features,),
-                        self.param_dtype)
+      bias = declare_param(self, "bias", partitioned(self.bias_init, axes), (self.features,),
+                           self.param_dtype)
       y = y + bias.astype(self.dtype)
     return y.reshape(lead + y.shape[1:])
 
@@ -468,16 +497,16 @@ class ConvTransposeKS(nn.Module):
     """x: [..., H, W, Cin] -> [..., s*H, s*W, features]."""
     _check_hwc(x, f"ConvTransposeKS {self.name}")
     s = self.stride
-    kernel = self.param("kernel", partitioned(self.kernel_init, self.kernel_axes),
-                        (s, s, x.shape[-1], self.features), self.param_dtype)
+    kernel = declare_param(self, "kernel", partitioned(self.kernel_init, self.kernel_axes),
+                           (s, s, x.shape[-1], self.features), self.param_dtype)
     x = x.astype(self.dtype)
     y = jnp.einsum("...hwc,ijco->...hiwjo", x, kernel.astype(self.dtype))
     h, w = x.shape[-3], x.shape[-2]
     y = y.reshape(x.shape[:-3] + (h * s, w * s, self.features))
     if self.use_bias:
       axes = None if self.kernel_axes is None else (self.kernel_axes[-1],)
-      bias = self.param("bias", partitioned(self.bias_init, axes), (self.features,),
-                        self.param_dtype)
+      bias = declare_param(self, "bias", partitioned(self.bias_init, axes), (self.features,),
+                           self.param_dtype)
       y = y + bias.astype(self.dtype)
     return y
 
@@ -498,13 +527,13 @@ class Dense(nn.Module):
   @nn.compact
   def __call__(self, x: Array) -> Array:
     """x: [..., Cin] -> [..., features]."""
-    kernel = self.param("kernel", partitioned(self.kernel_init, self.kernel_axes),
-                        (x.shape[-1], self.features), self.param_dtype)
-    y = jnp.einsum("...i,io->...o", x.astype(self.dtype), kernel.astype(self.dtype))
+    kernel = declare_param(self, "kernel", partitioned(self.kernel_init, self.kernel_axes),
+                           (x.shape[-1], self.features), self.param_dtype)
+    y = matmul_last_axis(x.astype(self.dtype), kernel.astype(self.dtype))
     if self.use_bias:
       axes = None if self.kernel_axes is None else (self.kernel_axes[-1],)
-      bias = self.param("bias", partitioned(self.bias_init, axes), (self.features,),
-                        self.param_dtype)
+      bias = declare_param(self, "bias", partitioned(self.bias_init, axes), (self.features,),
+                           self.param_dtype)
       y = y + bias.astype(self.dtype)
     return y
 

@@ -210,8 +210,8 @@ class LayerScale(nn.Module):
   @nn.compact
   def __call__(self, x: Array) -> Array:
     init = lambda key, shape, dtype: jnp.full(shape, self.init_value, dtype)
-    gamma = self.param("gamma", layers.partitioned(init, (layers.EMBED,)), (self.dim,),
-                       self.param_dtype)
+    gamma = layers.declare_param(self, "gamma", layers.partitioned(init, (layers.EMBED,)),
+                                 (self.dim,), self.param_dtype)
     return x * gamma.astype(x.dtype)
 
 
@@ -518,14 +518,14 @@ class VisionTransformer(nn.Module):
     c = self.embed_dim
     kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
 
-    cls_token = self.param("cls_token",
-                           layers.partitioned(nn.initializers.normal(1e-6),
-                                              (None, None, layers.EMBED)),
-                           (1, 1, c), self.param_dtype)
-    pos_embed = self.param("pos_embed",
-                           layers.partitioned(nn.initializers.truncated_normal(0.02),
-                                              (None, None, layers.EMBED)),
-                           (1, 1 + self.pos_grid ** 2, c), self.param_dtype)
+    cls_token = layers.declare_param(self, "cls_token",
+                                     layers.partitioned(nn.initializers.normal(1e-6),
+                                                        (None, None, layers.EMBED)),
+                                     (1, 1, c), self.param_dtype)
+    pos_embed = layers.declare_param(self, "pos_embed",
+                                     layers.partitioned(nn.initializers.truncated_normal(0.02),
+                                                        (None, None, layers.EMBED)),
+                                     (1, 1 + self.pos_grid ** 2, c), self.param_dtype)
     x = PatchEmbed(c, p, name="patch_embed", **kw)(images)  # [B, h*w, C]
     aux: Dict[str, Any] = {"patch_embed": x, "patch_hw": (gh, gw)}
     pos = interpolate_pos_embed(pos_embed, (gh, gw), self.interpolate_offset)

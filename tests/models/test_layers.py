@@ -3,6 +3,7 @@
 The references below are written independently of the implementation: direct per-pixel loops
 over PyTorch's documented formulas in float64.
 """
+import flax
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
@@ -304,6 +305,60 @@ def test_logical_axes_are_optional_boxes():
   # kernel_axes=None gives plain arrays.
   raw = layers.Conv(4, 3, 1, 1, kernel_axes=None).init(jax.random.key(0), x)
   assert isinstance(raw["params"]["kernel"], jax.Array)
+
+
+class _WithDeclared(nn.Module):
+  """A kernel declared by `layers.declare_param` beside one declared by Flax's `param`."""
+
+  @nn.compact
+  def __call__(self, x):
+    init = layers.partitioned(nn.initializers.lecun_normal(), (layers.CONV_IN, layers.CONV_OUT))
+    declared = layers.declare_param(self, "declared", init, (x.shape[-1], 3), jnp.float32)
+    flax_param = self.param("flax_param", init, (x.shape[-1], 3), jnp.float32)
+    return x @ declared + x @ flax_param
+
+
+def test_declare_param_initialises_like_flax_and_reads_what_apply_is_given():
+  x = jnp.ones((2, 4))
+  boxed = _WithDeclared().init(jax.random.key(3), x)
+  params = nn.meta.unbox(boxed)["params"]
+  # Init is Flax's `param` (same RNG stream per name, same boxes).
+  assert tuple(nn.get_partition_spec(boxed)["params"]["declared"]) == (layers.CONV_IN,
+                                                                       layers.CONV_OUT)
+  rng = np.random.default_rng(11)
+  print("seed=11")
+  given = {"declared": rng.normal(size=(4, 3)).astype(np.float32),
+           "flax_param": rng.normal(size=(4, 3)).astype(np.float32)}
+  expected = np.ones((2, 4)) @ (given["declared"] + given["flax_param"])
+  for variables in ({"params": given}, {"params": jax.tree.map(jnp.asarray, given)}):
+    got = jax.jit(_WithDeclared().apply)(variables, x)
+    np.testing.assert_allclose(np.asarray(got), expected, rtol=1e-6)
+  # Boxed variables (as `init` returns them) are unboxed.
+  np.testing.assert_array_equal(np.asarray(_WithDeclared().apply(boxed, x)),
+                                np.asarray(_WithDeclared().apply({"params": params}, x)))
+
+
+def test_declare_param_rejects_a_wrong_shape_as_flax_does():
+  x = jnp.ones((2, 4))
+  params = nn.meta.unbox(_WithDeclared().init(jax.random.key(0), x))["params"]
+  for name in ("declared", "flax_param"):
+    bad = dict(params, **{name: jnp.zeros((5, 3))})
+    expected = rf'"{name}".*shape \(4, 3\).*shape \(5, 3\)'  # Flax's wording, either way
+    with pytest.raises(flax.errors.ScopeParamShapeError, match=expected):
+      _WithDeclared().apply({"params": bad}, x)
+
+
+def test_matmul_last_axis_is_the_einsum_it_replaces():
+  rng = np.random.default_rng(5)
+  print("seed=5")
+  for shape in ((7, 5), (2, 3, 11, 5)):
+    x = rng.normal(size=shape).astype(np.float32)
+    k = rng.normal(size=(5, 6)).astype(np.float32)
+    got = np.asarray(jax.jit(layers.matmul_last_axis)(x, k))
+    np.testing.assert_allclose(got, x.astype(np.float64) @ k.astype(np.float64), rtol=1e-5,
+                               atol=1e-5)
+    einsum = jax.jit(lambda a, b: jnp.einsum("...i,io->...o", a, b))(x, k)
+    np.testing.assert_array_equal(got, np.asarray(einsum))
 
 
 def test_mlp_matches_numpy():
