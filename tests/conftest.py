@@ -51,17 +51,19 @@ def _has_gpu() -> bool:
 
 
 # The files that take longest (CI's --durations), longest first, then the heavy run's. CI runs
-# the suite on 2 workers that take whole files (`-n 2 --dist loadfile`, so module fixtures are
-# built once) in this order (`--no-loadscope-reorder`; xdist would otherwise hand out the files
-# with the most tests first): the long files alternate between the workers and none starts last
-# on its own.
+# the suite on 2 workers that take whole groups of tests (`-n 2 --dist loadgroup`; every file
+# is a group of its own, so module fixtures are built once, except the files of
+# _SHARED_GROUPS) in this order (`--no-loadscope-reorder`; xdist would otherwise hand out the
+# groups with the most tests first): the long ones alternate between the workers and none
+# starts last on its own.
 _LONGEST_FIRST = (
     "tests/models/test_release_full_model.py",
     "tests/train/test_sharding.py",
     "tests/models/test_full_model.py",
+    "tests/models/test_temporal_zero_init.py",
+    "tests/tools/test_parity_bf16.py",
     "tests/eval/test_predict.py",
     "tests/eval/test_multi_device.py",
-    "tests/models/test_temporal_zero_init.py",
     "tests/eval/test_eval_switches.py",
     "tests/tools/test_mutations.py",
     "tests/models/test_prompt_refiner.py",
@@ -80,13 +82,31 @@ _LONGEST_FIRST = (
 )
 
 
+# Files that run one worker's process together: they convert the same MVSAnywhere full-model
+# vector file and run the same programs on it (the converted variables, the templates and the
+# jitted forwards are cached in the process: `tools/parity.py`), which on two workers were
+# traced twice and compiled (or loaded from the compilation cache) twice.
+_SHARED_GROUPS = {
+    "tests/models/test_full_model.py": "mvsanywhere_full_model",
+    "tests/models/test_temporal_zero_init.py": "mvsanywhere_full_model",
+    "tests/tools/test_parity_bf16.py": "mvsanywhere_full_model",
+}
+
+
+def _file_path(item) -> str:
+  return item.nodeid.split("::", 1)[0]
+
+
 def _file_rank(item) -> int:
-  path = item.nodeid.split("::", 1)[0]
+  path = _file_path(item)
   return _LONGEST_FIRST.index(path) if path in _LONGEST_FIRST else len(_LONGEST_FIRST)
 
 
 def pytest_collection_modifyitems(config, items):
   items.sort(key=_file_rank)  # stable: the order within a file is kept
+  for item in items:  # read by `--dist loadgroup` (inert otherwise)
+    path = _file_path(item)
+    item.add_marker(pytest.mark.xdist_group(_SHARED_GROUPS.get(path, path)))
   if _has_gpu():
     return
   skip_gpu = pytest.mark.skip(reason="needs a GPU (set DRIVEMVS_GPU_TESTS=1 on a GPU host)")
