@@ -188,6 +188,11 @@ def test_remat_one_frame_at_a_time_changes_nothing():
                                   has_aux=True))(params)
   np.testing.assert_allclose(np.asarray(t1), np.asarray(t0), rtol=1e-5, atol=1e-5)
   np.testing.assert_array_equal(np.asarray(v1), np.asarray(v0))
-  for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g0)):   # float32 noise per leaf norm
+  # float32 noise per leaf norm. Measured (the suite's unoptimised XLA, 2-core AMD EPYC with
+  # AVX-512): at most 1.27e-5 relative (stage1.conv0.bias, a sum over every pixel of the 3
+  # frames; remat against a float64 run of the plain encoder 1.31e-5, plain 1.9e-6); below
+  # 1e-5 with XLA's default optimisations and on the earlier VM. A frame left out of the scan
+  # changes these gradients by O(1).
+  for a, b in zip(jax.tree.leaves(g1), jax.tree.leaves(g0)):
     a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
-    assert np.linalg.norm(a - b) <= 1e-5 * np.linalg.norm(b) + 1e-7, np.linalg.norm(a - b)
+    assert np.linalg.norm(a - b) <= 5e-5 * np.linalg.norm(b) + 1e-7, np.linalg.norm(a - b)
