@@ -57,6 +57,8 @@ def _has_gpu() -> bool:
 # groups with the most tests first): the long ones alternate between the workers and none
 # starts last on its own.
 _LONGEST_FIRST = (
+    "tests/train/test_loop.py",
+    "tests/test_accelerator_check.py",
     "tests/models/test_release_full_model.py",
     "tests/train/test_sharding.py",
     "tests/models/test_full_model.py",
@@ -71,7 +73,6 @@ _LONGEST_FIRST = (
     "tests/models/test_prompt_encoder.py",
     "tests/test_losses.py",
     # The heavy run's (`-m heavy`; deselected by default).
-    "tests/train/test_loop.py",
     "tests/train/test_release_end_to_end.py",
     "tests/convert/test_convert_vda.py",
     "tests/eval/test_evaluate.py",

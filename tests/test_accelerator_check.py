@@ -39,7 +39,6 @@ SECTIONS = os.environ.get("DRIVEMVS_CHECK_SECTIONS", "peak,parity,forward,memory
 
 
 @pytest.mark.slow
-@pytest.mark.heavy
 def test_check_runs_on_cpu_and_prints_one_consistent_table(tmp_path):
   out = tmp_path / "check.json"
   res = subprocess.run(["bash", str(ROOT / "bench" / "accelerator_check.sh"), "--json",

@@ -1,13 +1,13 @@
 """The training loop end to end on the `test` model (train/loop.py, train/step.py, train.py).
 
-Every process here pays about a minute and a half before its first step on a 2-core CPU
-(tracing the train step, loading it from the persistent compilation cache), so the runs are
-few and shared: one uninterrupted 1-device run `A` (a subprocess that populates the cache the
-later 1-device runs load from), one 1-step `init_from` run, one workdir interrupted twice and
-then extended (SIGKILL while a checkpoint is written, SIGTERM at a random step, the finishing
-run, a second invocation with more steps), and one 2-process x 2-device run (data=2, fsdp=2)
-held to run A. The state's FSDP layout is checked without training
-(tests/train/test_builder.py). Every test here is marked slow.
+Every process here pays over a minute before its first step on a 2-core CPU (tracing the
+train step, loading it from the persistent compilation cache), so the runs are few and shared:
+one uninterrupted 1-device run `A` (a subprocess that populates the cache the later 1-device
+runs load from); in CI, a run stopped by SIGTERM at a random step and its finishing run, held
+to run A; in the heavy tier (`-m heavy`), one 1-step `init_from` run, one NaN-weights run, a
+workdir SIGKILLed while a checkpoint is written, finished and then extended, and one 2-process
+x 2-device run (data=2, fsdp=2) held to run A. The state's FSDP layout is checked without
+training (tests/train/test_builder.py). Every test here is marked slow.
 """
 
 import json
@@ -25,7 +25,7 @@ import loop_test_config
 import multihost
 from drivemvs_jax.train import checkpoint
 
-pytestmark = [pytest.mark.slow, pytest.mark.heavy]
+pytestmark = pytest.mark.slow
 STEPS = 10
 CONFIG = str(pathlib.Path(loop_test_config.__file__))
 REQUIRED = ("step", "loss", "depth", "grad", "normals", "temporal", "sky", "l2_grads",
@@ -88,6 +88,7 @@ def test_run_writes_everything(run_a):
   assert (work / "checkpoints" / str(STEPS) / "data" / "process_0-of-1.json").exists()
 
 
+@pytest.mark.heavy
 def test_init_from_a_run_loads_params_and_batch_stats(run_a, tmp_path, cache_dir):
   """`config.init_from` = another run's workdir: every parameter and BatchNorm statistic
   loads (nothing missing, nothing unused), and training starts at step 1."""
@@ -105,6 +106,7 @@ def test_init_from_a_run_loads_params_and_batch_stats(run_a, tmp_path, cache_dir
   assert sorted(train) == [1]
 
 
+@pytest.mark.heavy
 def test_non_finite_weights_stop_the_run_naming_the_terms(run_a, tmp_path, cache_dir):
   """`init_from` weights with one NaN kernel (run A's otherwise, so the compiled step is run
   A's): the loop's finite check stops the run at step 1 with NonFiniteError naming the
@@ -165,46 +167,44 @@ def _committed_steps(work):
       if ckpt_dir.is_dir() else []
 
 
-def test_interrupted_runs_resume_exactly_and_a_second_invocation_extends(run_a, tmp_path,
-                                                                        cache_dir):
-  """One workdir through four invocations.
+def _assert_finished_run_equals_run_a(work, work_a, why):
+  """A run finished after an interruption: every step's loss, the data iterator states both
+  runs saved (the loop prefetches one batch: the saved state must be of the consumed one) and
+  the final parameters equal run A's bits."""
+  train_k, _ = _metrics(work)
+  train_a, _ = _metrics(work_a)
+  assert sorted(train_k) == sorted(train_a), why
+  for s in train_a:
+    assert train_k[s]["loss"] == train_a[s]["loss"], (s, why)
+  both = sorted(set(_committed_steps(work)) & set(_committed_steps(work_a)))
+  assert STEPS in both
+  for s in both:
+    data = pathlib.Path("checkpoints", str(s), "data", "process_0-of-1.json")
+    assert (work / data).read_text() == (work_a / data).read_text(), (s, why)
+  pa, pk = _final_params(work_a, STEPS), _final_params(work, STEPS)
+  assert sorted(pa) == sorted(pk) and len(pa) > 100
+  for key in pa:
+    np.testing.assert_array_equal(pk[key], pa[key], err_msg=key)
 
-  1. SIGKILL 0-50 ms after step 2 or 4 is logged: the loop logs step k and then saves it
-     asynchronously, so the kill lands while the step-k checkpoint is being written (and
-     in the middle of step k+1); only committed steps survive.
-  2. SIGTERM a moment after a later random step k: the run resumes from what survived,
-     exits 0 having committed a checkpoint at the step it stopped at (k or the next; odd
-     steps are no periodic save) and runs no eval.
-  3. The finishing run resumes there (profiling its first steps on the way). Losses of every
-     step, the data iterator states both runs saved (the loop prefetches one batch: the
-     saved state must be of the consumed one) and the final parameters equal run A's bits.
-  4. A second invocation with 2 more steps resumes from the finished run's last step.
-  """
+
+def test_sigterm_commits_the_step_reached_and_the_next_run_resumes_bit_identically(
+    run_a, tmp_path, cache_dir):
+  """`train.py` gets SIGTERM a moment after a random step k: it exits 0 having committed a
+  checkpoint at the step it stopped at (k or the next; odd steps are no periodic save) and runs
+  no eval. The next invocation resumes there (profiling its first steps on the way) and ends
+  with run A's losses, data iterator states and parameters, bit for bit."""
   work_a, _ = run_a
-  work = tmp_path / "interrupted"
+  work = tmp_path / "sigterm"
   cached = {"train.compilation_cache_dir": cache_dir}
-  rng = _seeded_random("test_interrupted_runs_resume_exactly_and_a_second_invocation_extends")
-  save_step = rng.choice([2, 4])
-  k, delay = rng.randint(save_step + 1, STEPS - 3), rng.uniform(0.0, 0.3)
-  why = dict(save_step=save_step, k=k, delay=delay)
+  rng = _seeded_random("test_sigterm_commits_the_step_reached_and_the_next_run_resumes")
+  k, delay = rng.randint(3, STEPS - 3), rng.uniform(0.0, 0.3)
+  why = dict(k=k, delay=delay)
 
-  # 1. SIGKILL while the checkpoint of `save_step` is written.
-  proc, seen = _signal_at(work, cached, save_step, rng.uniform(0.0, 0.05), signal.SIGKILL)
-  proc.wait()
-  assert any(f"step {save_step}/" in l for l in seen), "".join(seen[-20:])
-  # Orbax commits a step by renaming its temporary folder to the step number: what survived
-  # the kill (step 2's save may still have been finishing when step 4 was logged).
-  committed = _committed_steps(work)
-
-  # 2. SIGTERM a moment after step k.
   proc, seen = _signal_at(work, cached, k, delay, signal.SIGTERM)
   rest, _ = proc.communicate(timeout=600)
   log = "".join(seen) + rest
   assert proc.returncode == 0, (why, log[-3000:])
-  if committed:
-    assert f"step {committed[-1]} (workdir)" in log, (committed, why, log[-3000:])
-  else:
-    assert "training from scratch" in log, (why, log[-3000:])
+  assert "training from scratch" in log, (why, log[-3000:])
   stopped = re.search(r"preempted: stopped after step (\d+)/%d, checkpoint (\S+) committed"
                       % STEPS, log)
   assert stopped, (why, log[-3000:])
@@ -216,30 +216,51 @@ def test_interrupted_runs_resume_exactly_and_a_second_invocation_extends(run_a, 
   train_t, evals_t = _metrics(work)
   assert sorted(train_t) == list(range(1, stop + 1)) and not evals_t, why
 
-  # 3. The finishing run traces its first steps (up to 2: the stop step may be STEPS - 1).
+  # The finishing run traces its first steps (up to 2: the stop step may be STEPS - 1).
   profile_start, profile_count = stop + 1, min(2, STEPS - stop)
   logs = _run_subprocess(work, {**cached, "train.profile_steps": [profile_start, profile_count]})
   assert f"resumed from {work / 'checkpoints'} step {stop} (workdir)" in logs[0]
-  train_k, _ = _metrics(work)
-  train_a, _ = _metrics(work_a)
-  assert sorted(train_k) == sorted(train_a)
-  for s in train_a:
-    assert train_k[s]["loss"] == train_a[s]["loss"], (s, why, stop)
-  both = sorted(set(_committed_steps(work)) & set(_committed_steps(work_a)))
-  assert STEPS in both
-  for s in both:
-    data = pathlib.Path("checkpoints", str(s), "data", "process_0-of-1.json")
-    assert (work / data).read_text() == (work_a / data).read_text(), (s, why, stop)
-  pa, pk = _final_params(work_a, STEPS), _final_params(work, STEPS)
-  assert sorted(pa) == sorted(pk) and len(pa) > 100
-  for key in pa:
-    np.testing.assert_array_equal(pk[key], pa[key], err_msg=key)
+  _assert_finished_run_equals_run_a(work, work_a, (why, stop))
   traces = list((work / "profile" / "plugins" / "profile").glob("*/*.xplane.pb"))
   assert len(traces) == 1 and traces[0].stat().st_size > 0, traces
   profile_end = profile_start + profile_count - 1
   assert f"profile of steps {profile_start}-{profile_end} written to" in logs[0], (why, stop)
 
-  # 4. A second invocation of the finished run with more steps continues it.
+
+@pytest.mark.heavy
+def test_sigkill_while_saving_keeps_committed_steps_and_a_second_invocation_extends(
+    run_a, tmp_path, cache_dir):
+  """One workdir through three invocations.
+
+  1. SIGKILL 0-50 ms after step 2 or 4 is logged: the loop logs step k and then saves it
+     asynchronously, so the kill lands while the step-k checkpoint is being written (and
+     in the middle of step k+1); only committed steps survive.
+  2. The finishing run resumes from what survived (or from scratch) and ends with run A's
+     losses, data iterator states and parameters, bit for bit.
+  3. A second invocation with 2 more steps resumes from the finished run's last step.
+  """
+  work_a, _ = run_a
+  work = tmp_path / "killed"
+  cached = {"train.compilation_cache_dir": cache_dir}
+  rng = _seeded_random("test_sigkill_while_saving_keeps_committed_steps")
+  save_step, delay = rng.choice([2, 4]), rng.uniform(0.0, 0.05)
+  why = dict(save_step=save_step, delay=delay)
+
+  proc, seen = _signal_at(work, cached, save_step, delay, signal.SIGKILL)
+  proc.wait()
+  assert any(f"step {save_step}/" in l for l in seen), "".join(seen[-20:])
+  # Orbax commits a step by renaming its temporary folder to the step number: what survived
+  # the kill (step 2's save may still have been finishing when step 4 was logged).
+  committed = _committed_steps(work)
+
+  logs = _run_subprocess(work, cached)
+  if committed:
+    assert f"resumed from {work / 'checkpoints'} step {committed[-1]} (workdir)" in logs[0], (
+        committed, why, logs[0][-3000:])
+  else:
+    assert "training from scratch" in logs[0], (why, logs[0][-3000:])
+  _assert_finished_run_equals_run_a(work, work_a, (why, committed))
+
   logs = _run_subprocess(work, {**cached, "train.num_steps": STEPS + 2, "train.eval_every": 0})
   assert f"resumed from {work / 'checkpoints'} step {STEPS} (workdir)" in logs[0]
   assert "training from scratch" not in logs[0]
@@ -290,6 +311,7 @@ def _compare(rows, ref):
 TWO_PROCESS_STEPS = 4
 
 
+@pytest.mark.heavy
 def test_two_processes_sharded_match_one_device(run_a, tmp_path, cache_dir):
   """2 processes x 2 devices, data=2 x fsdp=2 (parameters and optimiser state split over
   the processes' devices, each process reading its own half of the batch): the first steps
