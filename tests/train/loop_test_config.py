@@ -1,6 +1,6 @@
 """The loop tests' config: the `test` model variant at 64x96, T=2, N=2, batch 4 (test helper).
 
-`get_config(overrides)` takes a dict of dotted keys ('train.num_steps': 10, ...). The schedule
+`get_config(overrides)` takes a dict of dotted keys ('train.num_steps': 6, ...). The schedule
 lengths are fixed (not derived from num_steps) so that runs of different lengths compile the
 same train step (and share the persistent compilation cache).
 """
@@ -10,7 +10,7 @@ from drivemvs_jax.config_lib import base_config
 
 def get_config(overrides=None):
   c = base_config(variant="test", image_hw=(64, 96), frames=2, sources=2, batch_size=4,
-                  num_steps=10)
+                  num_steps=6)
   c.optim.schedules.matching.boundaries = (3,)
   c.optim.schedules.tcc.num_steps = 100
   c.optim.schedules.mono.num_steps = 100
@@ -32,7 +32,7 @@ def get_config(overrides=None):
   c.train.log_every = 1
   c.train.checkpoint_every = 2
   c.train.keep_checkpoints = 5
-  c.train.eval_every = 10
+  c.train.eval_every = 6
   c.train.eval_batches = 1
   c.train.num_pictures = 1
   c.train.compilation_cache_dir = ""

@@ -26,6 +26,10 @@ HERE = pathlib.Path(__file__).resolve().parent
 REPO = HERE.parents[1]
 
 
+# Every YNN fusion type removed from XLA:CPU's default list (the flag's '-' form).
+NO_YNN_FUSIONS = "-individual_dot,-individual_convolution,-dot,-eltwise,-reduce"
+
+
 def free_port() -> int:
   with socket.socket() as s:
     s.bind(("127.0.0.1", 0))
@@ -38,7 +42,13 @@ def worker_env(*, devices: int, process_id: int = 0, num_processes: int = 1, por
   env = dict(os.environ)
   env.update(extra_env or {})
   env["JAX_PLATFORMS"] = "cpu"
-  env["XLA_FLAGS"] = f"--xla_force_host_platform_device_count={devices}"
+  # Without XLA:CPU's YNNPACK fusions: loading a cached executable rebuilds each YNN fusion
+  # thunk with a lookup over all the program's instructions, which made loading the loop
+  # tests' cached train step take 22 s (10 s without them; measured with perf, 2026-12-21).
+  # These processes load far more than they compile (every later run of a test loads run A's
+  # programs); in-process tests keep XLA's defaults (there the flag made compiles slower).
+  env["XLA_FLAGS"] = (f"--xla_force_host_platform_device_count={devices} "
+                      f"--xla_cpu_experimental_ynn_fusion_type={NO_YNN_FUSIONS}")
   env["PYTHONPATH"] = os.pathsep.join([str(HERE), str(REPO), env.get("PYTHONPATH", "")])
   for k in ("JAX_COORDINATOR_ADDRESS", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"):
     env.pop(k, None)

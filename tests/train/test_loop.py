@@ -26,7 +26,9 @@ import multihost
 from drivemvs_jax.train import checkpoint
 
 pytestmark = pytest.mark.slow
-STEPS = 10
+# Every step of these runs costs 2-4 s of the (unoptimised, shared) CPU; 6 steps keep three
+# periodic saves (2, 4, 6) and a step after the learning-rate boundary at 3.
+STEPS = 6
 CONFIG = str(pathlib.Path(loop_test_config.__file__))
 REQUIRED = ("step", "loss", "depth", "grad", "normals", "temporal", "sky", "l2_grads",
             "lr/matching", "lr/tcc", "lr/mono")
@@ -60,7 +62,7 @@ def cache_dir(tmp_path_factory):
 
 @pytest.fixture(scope="module")
 def run_a(tmp_path_factory, cache_dir):
-  """1 device, 10 steps from scratch, uninterrupted."""
+  """1 device, STEPS steps from scratch, uninterrupted."""
   work = tmp_path_factory.mktemp("run_a")
   logs = _run_subprocess(work, {"train.compilation_cache_dir": cache_dir})
   return work, logs
@@ -84,7 +86,7 @@ def test_run_writes_everything(run_a):
   assert all(k in evals[0] for k in ("eval/mae", "eval/abs_rel", "eval/tau"))
   assert (work / "pictures" / f"step_{STEPS:06d}_0.png").stat().st_size > 0
   steps = sorted(int(p.name) for p in (work / "checkpoints").iterdir() if p.name.isdigit())
-  assert steps == [2, 4, 6, 8, 10]
+  assert steps == list(range(2, STEPS + 1, 2))
   assert (work / "checkpoints" / str(STEPS) / "data" / "process_0-of-1.json").exists()
 
 
@@ -197,7 +199,7 @@ def test_sigterm_commits_the_step_reached_and_the_next_run_resumes_bit_identical
   work = tmp_path / "sigterm"
   cached = {"train.compilation_cache_dir": cache_dir}
   rng = _seeded_random("test_sigterm_commits_the_step_reached_and_the_next_run_resumes")
-  k, delay = rng.randint(3, STEPS - 3), rng.uniform(0.0, 0.3)
+  k, delay = rng.randint(2, STEPS - 2), rng.uniform(0.0, 0.3)
   why = dict(k=k, delay=delay)
 
   proc, seen = _signal_at(work, cached, k, delay, signal.SIGTERM)
@@ -218,7 +220,9 @@ def test_sigterm_commits_the_step_reached_and_the_next_run_resumes_bit_identical
 
   # The finishing run traces its first steps (up to 2: the stop step may be STEPS - 1).
   profile_start, profile_count = stop + 1, min(2, STEPS - stop)
-  logs = _run_subprocess(work, {**cached, "train.profile_steps": [profile_start, profile_count]})
+  # (No eval: run A's evaluation is checked above; the parameters are what must match.)
+  logs = _run_subprocess(work, {**cached, "train.eval_every": 0,
+                                "train.profile_steps": [profile_start, profile_count]})
   assert f"resumed from {work / 'checkpoints'} step {stop} (workdir)" in logs[0]
   _assert_finished_run_equals_run_a(work, work_a, (why, stop))
   traces = list((work / "profile" / "plugins" / "profile").glob("*/*.xplane.pb"))
@@ -288,7 +292,7 @@ def test_tensorboard_events_of_a_run(run_a):
   assert [(tag, step, v[3]) for tag, step, kind, v in events if kind == "image"] == [
       ("eval/picture_0", STEPS, png)]
   texts = [v for tag, _, kind, v in events if kind == "text"]
-  assert len(texts) == 1 and '"num_steps": 10' in texts[0]
+  assert len(texts) == 1 and f'"num_steps": {STEPS}' in texts[0]
 
 
 def _compare(rows, ref):
