@@ -132,7 +132,6 @@ def test_run_evaluation_on_8_devices_equals_1(stand_in, config, tmp_path):
     np.testing.assert_allclose(res["eight"][key], res["one"][key], rtol=1e-5, err_msg=key)
 
 
-@pytest.mark.heavy
 def test_predict_clip_and_command_on_8_devices_equal_1(workdir, clip, tmp_path):  # noqa: F811
   model = drivemvs_jax.load(workdir)
   arrays = _clip_arrays(clip)
