@@ -137,14 +137,8 @@ class CostVolumeViT(nn.Module):
   def embed_tokens(self, tokens: Array, grid_hw: Tuple[int, int]) -> Tuple[Array, Array]:
     """[cls; tokens] + interpolated pos-embed: ([B, 1+L, C], pos [1, 1+L, C])."""
     b, _, c = tokens.shape
-    cls_token = layers.declare_param(self, "cls_token",
-                                     layers.partitioned(nn.initializers.normal(1e-6),
-                                                        (None, None, layers.EMBED)),
-                                     (1, 1, c), self.param_dtype)
-    pos_embed = layers.declare_param(self, "pos_embed",
-                                     layers.partitioned(nn.initializers.truncated_normal(0.02),
-                                                        (None, None, layers.EMBED)),
-                                     (1, 1 + self.pos_grid ** 2, c), self.param_dtype)
+    cls_token, pos_embed = vit.declare_cls_and_pos_embed(self, c, self.pos_grid,
+                                                         self.param_dtype)
     pos = vit.interpolate_pos_embed(pos_embed, grid_hw, self.interpolate_offset)
     x = jnp.concatenate([jnp.broadcast_to(cls_token.astype(tokens.dtype), (b, 1, c)), tokens],
                         axis=1)

@@ -431,6 +431,21 @@ def unstack_scanned_blocks(params: Mapping[str, Any]) -> Dict[str, Any]:
   return out
 
 
+def declare_cls_and_pos_embed(module: nn.Module, embed_dim: int, pos_grid: int,
+                              param_dtype: Any) -> Tuple[Array, Array]:
+  """A ViT's `cls_token` [1, 1, C] and `pos_embed` [1, 1 + pos_grid**2, C] parameters of
+  `module` (DINOv2's initialisers; the embedding axis FSDP-partitioned)."""
+  cls_token = layers.declare_param(module, "cls_token",
+                                   layers.partitioned(nn.initializers.normal(1e-6),
+                                                      (None, None, layers.EMBED)),
+                                   (1, 1, embed_dim), param_dtype)
+  pos_embed = layers.declare_param(module, "pos_embed",
+                                   layers.partitioned(nn.initializers.truncated_normal(0.02),
+                                                      (None, None, layers.EMBED)),
+                                   (1, 1 + pos_grid ** 2, embed_dim), param_dtype)
+  return cls_token, pos_embed
+
+
 def interpolate_pos_embed(pos_embed: Array, grid_hw: Tuple[int, int],
                           offset: float = INTERPOLATE_OFFSET) -> Array:
   """DINOv2's `interpolate_pos_encoding` for a patch grid of (h, w).
@@ -518,14 +533,7 @@ class VisionTransformer(nn.Module):
     c = self.embed_dim
     kw = dict(dtype=self.dtype, param_dtype=self.param_dtype)
 
-    cls_token = layers.declare_param(self, "cls_token",
-                                     layers.partitioned(nn.initializers.normal(1e-6),
-                                                        (None, None, layers.EMBED)),
-                                     (1, 1, c), self.param_dtype)
-    pos_embed = layers.declare_param(self, "pos_embed",
-                                     layers.partitioned(nn.initializers.truncated_normal(0.02),
-                                                        (None, None, layers.EMBED)),
-                                     (1, 1 + self.pos_grid ** 2, c), self.param_dtype)
+    cls_token, pos_embed = declare_cls_and_pos_embed(self, c, self.pos_grid, self.param_dtype)
     x = PatchEmbed(c, p, name="patch_embed", **kw)(images)  # [B, h*w, C]
     aux: Dict[str, Any] = {"patch_embed": x, "patch_hw": (gh, gw)}
     pos = interpolate_pos_embed(pos_embed, (gh, gw), self.interpolate_offset)
