@@ -4,7 +4,7 @@ Every process here pays over a minute before its first step on a 2-core CPU (tra
 train step, loading it from the persistent compilation cache), so the runs are few and shared:
 one uninterrupted 1-device run `A` (a subprocess that populates the cache the later 1-device
 runs load from); in CI, a run stopped by SIGTERM at a random step and its finishing run, held
-to run A, a 1-step `init_from` run and a NaN-weights run; in the heavy tier (`-m heavy`), a
+to run A; in the heavy tier (`-m heavy`), a 1-step `init_from` run, a NaN-weights run, a
 workdir SIGKILLed while a checkpoint is written, finished and then extended, and one 2-process
 x 2-device run (data=2, fsdp=2) held to run A. The state's FSDP layout is checked without
 training (tests/train/test_builder.py). Every test here is marked slow.
@@ -90,6 +90,7 @@ def test_run_writes_everything(run_a):
   assert (work / "checkpoints" / str(STEPS) / "data" / "process_0-of-1.json").exists()
 
 
+@pytest.mark.heavy
 def test_init_from_a_run_loads_params_and_batch_stats(run_a, tmp_path, cache_dir):
   """`config.init_from` = another run's workdir: every parameter and BatchNorm statistic
   loads (nothing missing, nothing unused), and training starts at step 1."""
@@ -107,6 +108,7 @@ def test_init_from_a_run_loads_params_and_batch_stats(run_a, tmp_path, cache_dir
   assert sorted(train) == [1]
 
 
+@pytest.mark.heavy
 def test_non_finite_weights_stop_the_run_naming_the_terms(run_a, tmp_path, cache_dir):
   """`init_from` weights with one NaN kernel (run A's otherwise, so the compiled step is run
   A's): the loop's finite check stops the run at step 1 with NonFiniteError naming the
