@@ -109,7 +109,7 @@ def declare_param(module: nn.Module, name: str, init_fn: Initializer, shape: Seq
 
   When the parameter exists (apply), Flax's `param` re-checks its shape by tracing `init_fn`
   under `jax.eval_shape` on every call: a few ms of tracing per parameter (a truncated-normal
-  initialiser is dozens of ops), which was about a third of tracing a whole model's forward.
+  initialiser is dozens of ops), about 40% of tracing a forward (docs/DECISIONS.md).
   Here the stored shape is compared with `shape` directly (the same check, the same error).
   Creating a parameter (init, or a mutable "params" collection without it) is Flax's `param`.
   """
