@@ -36,13 +36,18 @@ def _table_rows(text):
 # The CPU preset's train row compiles the `test` widths' train step, minutes on a 2-core CPU:
 # CI leaves the section out; DRIVEMVS_CHECK_SECTIONS=peak,parity,forward,train,memory runs it.
 SECTIONS = os.environ.get("DRIVEMVS_CHECK_SECTIONS", "peak,parity,forward,memory")
+# A forward budget of 1 s runs the section's first row (a row always runs first) and skips the
+# other three (the budget rule, each 13-15 s of a 2-core CPU); DRIVEMVS_CHECK_BUDGET="" runs
+# them within the CPU preset's own budget.
+BUDGET = os.environ.get("DRIVEMVS_CHECK_BUDGET", "forward=1")
 
 
 @pytest.mark.slow
 def test_check_runs_on_cpu_and_prints_one_consistent_table(tmp_path):
   out = tmp_path / "check.json"
   res = subprocess.run(["bash", str(ROOT / "bench" / "accelerator_check.sh"), "--json",
-                        str(out), "--quiet", "--sections", SECTIONS], cwd=tmp_path,
+                        str(out), "--quiet", "--sections", SECTIONS]
+                       + (["--budget", BUDGET] if BUDGET else []), cwd=tmp_path,
                        env=_cpu_env(), capture_output=True, text=True, timeout=900,
                        check=False)
   assert res.returncode == 0, res.stdout[-3000:] + res.stderr[-3000:]
@@ -72,6 +77,9 @@ def test_check_runs_on_cpu_and_prints_one_consistent_table(tmp_path):
     assert r["result"].startswith("PASS")
   # Forward: rate = model FLOPs / latency, % of peak = rate / that dtype's peak.
   assert measured("forward")
+  if BUDGET == "forward=1":
+    assert [r["result"].startswith("skipped: budget forward=1 s")
+            for r in by_section["forward"]] == [False, True, True, True], by_section["forward"]
   for r in measured("forward"):
     for key in ("compile_s", "time_ms", "model_gflop", "rate", "memory_bytes", "wall_s"):
       assert r[key] > 0 and math.isfinite(r[key]), (key, r)

@@ -1,6 +1,7 @@
 """bfloat16 on the public vectors: within the stated bounds (tools/parity_bf16.py BF16_TOL),
 and really bfloat16 (the same outputs fail the float32 tolerances)."""
 import pathlib
+import re
 
 import numpy as np
 import pytest
@@ -34,14 +35,19 @@ def test_mvsanywhere_full_model_in_bfloat16_is_within_the_stated_bounds(capsys):
   assert parity.main([str(path), "--dtype", "bfloat16"]) == 0
   out = capsys.readouterr().out
   assert "in bfloat16" in out and "PARITY PASSED" in out and "FAIL " not in out
-  # The run was bfloat16: its depth is far outside the float32 tolerance (6.6e-6 measured).
-  vf = common.load_vector_file(path)
-  run = parity.run_full_model(vf, dtype="bfloat16")
-  depth = run.out["depth_scales"][0][:, 0]
-  ref = vf.outputs["depth_pred_s0_b1hw"][:, 0]
-  assert not parity.compare("depth", depth, ref, parity.TOL["depth"]).passed
-  mean, _ = parity_bf16.relative_error_stats(depth, ref)
-  assert 1e-3 < mean < parity_bf16.BF16_TOL["depth"].mean_rel
+  # The run was bfloat16 (one run, read from its printed row): the final depth's mean relative
+  # error (1.1e-2 measured) is above 1e-3 and above every relative bound of the float32
+  # tolerance including its atol at the smallest reference depth, so the same output fails
+  # float32 parity (6.6e-6 measured there) at some pixel.
+  row = re.search(r"^outputs/depth_pred_s0_b1hw \[mean rel\]\s+\[[^]]*\]\s+(\S+)", out, re.M)
+  assert row, out
+  mean = float(row.group(1))
+  ref = common.load_vector_file(path).outputs["depth_pred_s0_b1hw"][:, 0]
+  tol = parity.TOL["depth"]
+  float32_rel = max(tol.rtol, tol.stationary[1]) + max(tol.atol, tol.stationary[0]) / np.abs(
+      ref).min()
+  assert max(1e-3, float32_rel) < mean < parity_bf16.BF16_TOL["depth"].mean_rel, (mean,
+                                                                                  float32_rel)
 
 
 @pytest.mark.heavy
