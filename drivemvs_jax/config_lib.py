@@ -127,6 +127,8 @@ def base_config(*, variant: str, image_hw: tuple[int, int], frames: int, sources
   config.train.tensorboard = "auto"
   # (start, count): a jax.profiler trace of steps start..start+count-1 in W/profile; (0, 0) off.
   config.train.profile_steps = (0, 0)
+  # Python calls in that trace too (jax.profiler's Python tracer; slows the traced steps).
+  config.train.profile_python = False
   # Persistent XLA compilation cache ('' = off). Compiling the train step takes minutes on a
   # CPU; a cache folder (e.g. W/xla_cache) makes resumed runs and re-evaluations start fast.
   config.train.compilation_cache_dir = ""

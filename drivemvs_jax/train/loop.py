@@ -54,6 +54,11 @@ refuses to start without `init_from` or a checkpoint, `check_init_source`), and
                                  `StepTraceAnnotation("train", step_num=step)`; count 0 = off.
                                  The trace (`*.xplane.pb`, `*.trace.json.gz`) opens in
                                  TensorBoard's profile plugin / XProf or Perfetto.
+  train.profile_python (False)   also record every Python call in the trace (jax.profiler's
+                                 Python tracer, its default): it shows host-side Python (data
+                                 loading, logging) but slows the traced steps, most of all a
+                                 first step that traces and compiles (a 2-step window with it:
+                                 56 s instead of 25 s, test model on a 2-core CPU).
 """
 
 from __future__ import annotations
@@ -277,8 +282,9 @@ class StepProfiler:
   """
 
   def __init__(self, log_dir: PathLike, start: int, count: int, *,
-               active: bool = True):
+               active: bool = True, python_tracer: bool = False):
     self.log_dir = paths.as_path(log_dir)
+    self.python_tracer = bool(python_tracer)
     self._trace_dir = None    # a MirroredDir: jax.profiler writes local files only
     self.start, self.end = int(start), int(start) + int(count)
     self.enabled = bool(active) and count > 0
@@ -290,7 +296,9 @@ class StepProfiler:
     if self.enabled and not self.tracing and self.start <= step < self.end:
       self._trace_dir = paths.MirroredDir(self.log_dir)
       self._trace_dir.local.mkdir(parents=True, exist_ok=True)
-      jax.profiler.start_trace(str(self._trace_dir.local))
+      options = jax.profiler.ProfileOptions()
+      options.python_tracer_level = 1 if self.python_tracer else 0
+      jax.profiler.start_trace(str(self._trace_dir.local), profiler_options=options)
       self.tracing = True
     if self.tracing:
       self.traced.append(int(step))
@@ -542,7 +550,8 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: PathLike
   step = int(jax.device_get(state.step))
   eval_every = int(tcfg.eval_every)
   checkpoint_every = int(tcfg.checkpoint_every)
-  profiler = StepProfiler(workdir / PROFILE_SUBDIR, *profile_steps, active=process_index == 0)
+  profiler = StepProfiler(workdir / PROFILE_SUBDIR, *profile_steps, active=process_index == 0,
+                          python_tracer=bool(tcfg.get("profile_python", False)))
   first_step, t_start = step, None
   _log.info("training steps %d -> %d (finite check every %d)", step, num_steps, check_every)
   with _Preemption(ckpt) as preemption:

@@ -3,8 +3,8 @@
 Every process here pays over a minute before its first step on a 2-core CPU (tracing the
 train step, loading it from the persistent compilation cache), so the runs are few and shared:
 one uninterrupted 1-device run `A` (a subprocess that populates the cache the later 1-device
-runs load from); in CI, a run stopped by SIGTERM at a random step and its finishing run, held
-to run A; in the heavy tier (`-m heavy`), a 1-step `init_from` run, a NaN-weights run, a
+runs load from); in CI, a run resumed from run A's step 2 and stopped by SIGTERM at a random
+step, and its finishing run, held to run A; in the heavy tier (`-m heavy`), a 1-step `init_from` run, a NaN-weights run, a
 workdir SIGKILLed while a checkpoint is written, finished and then extended, and one 2-process
 x 2-device run (data=2, fsdp=2) held to run A. The state's FSDP layout is checked without
 training (tests/train/test_builder.py). Every test here is marked slow.
@@ -15,6 +15,7 @@ import os
 import pathlib
 import random
 import re
+import shutil
 import signal
 import time
 
@@ -189,24 +190,41 @@ def _assert_finished_run_equals_run_a(work, work_a, why):
     np.testing.assert_array_equal(pk[key], pa[key], err_msg=key)
 
 
+def _workdir_at_step(work_a, work, step):
+  """`work` as run A's workdir was after `step`: its config, that step's checkpoint and the
+  train rows of steps 1..step (the loop appends to metrics.jsonl)."""
+  (work / "checkpoints").mkdir(parents=True)
+  shutil.copytree(work_a / "checkpoints" / str(step), work / "checkpoints" / str(step))
+  shutil.copy(work_a / "config.json", work / "config.json")
+  rows = [l for l in (work_a / "metrics.jsonl").read_text().splitlines()
+          if "loss" in json.loads(l) and json.loads(l)["step"] <= step]
+  (work / "metrics.jsonl").write_text("".join(l + "\n" for l in rows))
+
+
 def test_sigterm_commits_the_step_reached_and_the_next_run_resumes_bit_identically(
     run_a, tmp_path, cache_dir):
   """`train.py` gets SIGTERM a moment after a random step k: it exits 0 having committed a
   checkpoint at the step it stopped at (k or the next; odd steps are no periodic save) and runs
   no eval. The next invocation resumes there (profiling its first steps on the way) and ends
-  with run A's losses, data iterator states and parameters, bit for bit."""
+  with run A's losses, data iterator states and parameters, bit for bit.
+
+  The interrupted process starts from run A's step-2 checkpoint (a workdir as run A left it
+  after step 2), not from scratch: run A is the from-scratch start, and this spares the test a
+  third model init (in CI, ~20 s of a loaded 2-core CPU)."""
   work_a, _ = run_a
   work = tmp_path / "sigterm"
   cached = {"train.compilation_cache_dir": cache_dir}
   rng = _seeded_random("test_sigterm_commits_the_step_reached_and_the_next_run_resumes")
-  k, delay = rng.randint(2, STEPS - 2), rng.uniform(0.0, 0.3)
+  start = 2
+  k, delay = rng.randint(start + 1, STEPS - 2), rng.uniform(0.0, 0.3)
   why = dict(k=k, delay=delay)
+  _workdir_at_step(work_a, work, start)
 
   proc, seen = _signal_at(work, cached, k, delay, signal.SIGTERM)
   rest, _ = proc.communicate(timeout=600)
   log = "".join(seen) + rest
   assert proc.returncode == 0, (why, log[-3000:])
-  assert "training from scratch" in log, (why, log[-3000:])
+  assert f"resumed from {work / 'checkpoints'} step {start} (workdir)" in log, (why, log[-3000:])
   stopped = re.search(r"preempted: stopped after step (\d+)/%d, checkpoint (\S+) committed"
                       % STEPS, log)
   assert stopped, (why, log[-3000:])

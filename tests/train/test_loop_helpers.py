@@ -149,6 +149,24 @@ def test_profiler_stop_writes_a_window_cut_short(tmp_path):
   assert not profiler.tracing and _trace_steps(tmp_path / "p") == {1, 2}
 
 
+def _host_side_python_marker(x):
+  return x + 1.0
+
+
+@pytest.mark.parametrize("python_tracer", [False, True])
+def test_profiler_records_python_calls_only_when_asked(tmp_path, python_tracer):
+  """`train.profile_python`: the Python tracer's events (a function called inside the traced
+  step) are in the trace only when it is on; the step annotations either way."""
+  profiler = loop.StepProfiler(tmp_path / "p", 1, 1, python_tracer=python_tracer)
+  with profiler.step(1):
+    x = _host_side_python_marker(jnp.zeros(()))
+  profiler.step_done(1, x)
+  names = [e.get("name", "") for path in (tmp_path / "p").rglob("*.trace.json.gz")
+           for e in json.loads(gzip.decompress(path.read_bytes()))["traceEvents"]]
+  assert _trace_steps(tmp_path / "p") == {1}
+  assert any("_host_side_python_marker" in n for n in names) == python_tracer
+
+
 @pytest.mark.parametrize("start, count, active", [(1, 0, True), (1, 3, False)])
 def test_profiler_off_writes_nothing(tmp_path, start, count, active):
   profiler = loop.StepProfiler(tmp_path / "p", start, count, active=active)
