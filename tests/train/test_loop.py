@@ -4,9 +4,9 @@ Every process here pays over a minute before its first step on a 2-core CPU (tra
 train step, loading it from the persistent compilation cache), so the runs are few and shared:
 one uninterrupted 1-device run `A` (a subprocess that populates the cache the later 1-device
 runs load from); in CI, a run resumed from run A's step 2 and stopped by SIGTERM at a random
-step, and its finishing run, held to run A; in the heavy tier (`-m heavy`), a 1-step `init_from` run, a NaN-weights run, a
-workdir SIGKILLed while a checkpoint is written, finished and then extended, and one 2-process
-x 2-device run (data=2, fsdp=2) held to run A. The state's FSDP layout is checked without
+step, and its finishing run, held to run A; in the heavy tier (`-m heavy`), a 1-step
+`init_from` run, a NaN-weights run, a workdir SIGKILLed while a checkpoint is written, finished
+and then extended, and one 2-process x 2-device run (data=2, fsdp=2) held to run A. The state's FSDP layout is checked without
 training (tests/train/test_builder.py). Every test here is marked slow.
 """
 
@@ -210,7 +210,7 @@ def test_sigterm_commits_the_step_reached_and_the_next_run_resumes_bit_identical
 
   The interrupted process starts from run A's step-2 checkpoint (a workdir as run A left it
   after step 2), not from scratch: run A is the from-scratch start, and this spares the test a
-  third model init (in CI, ~20 s of a loaded 2-core CPU)."""
+  third model init and two steps (~10 s of a 2-core CPU with nothing beside it)."""
   work_a, _ = run_a
   work = tmp_path / "sigterm"
   cached = {"train.compilation_cache_dir": cache_dir}
