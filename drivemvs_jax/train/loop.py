@@ -270,8 +270,9 @@ class StepProfiler:
   Steps are numbered as the log numbers them (the first is 1). Every step runs inside
   `StepTraceAnnotation("train", step_num=step)` (cheap when no trace is running), which the
   profile viewers use to split the trace into steps. A remote `log_dir` (gs://...) is traced
-  into a local temporary folder, copied there when the trace stops. `active=False` (processes other than 0)
-  or count 0: annotations only. A run that resumes inside the window traces its remainder.
+  into a local temporary folder, copied there when the trace stops. `active=False` (processes
+  other than 0) or count 0: annotations only. A run that resumes inside the window traces its
+  remainder. `python_tracer`: also record Python calls (`train.profile_python`).
 
     profiler = StepProfiler(workdir / "profile", 10, 5)
     with profiler.step(step):

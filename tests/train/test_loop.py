@@ -6,8 +6,9 @@ one uninterrupted 1-device run `A` (a subprocess that populates the cache the la
 runs load from); in CI, a run resumed from run A's step 2 and stopped by SIGTERM at a random
 step, and its finishing run, held to run A; in the heavy tier (`-m heavy`), a 1-step
 `init_from` run, a NaN-weights run, a workdir SIGKILLed while a checkpoint is written, finished
-and then extended, and one 2-process x 2-device run (data=2, fsdp=2) held to run A. The state's FSDP layout is checked without
-training (tests/train/test_builder.py). Every test here is marked slow.
+and then extended, and one 2-process x 2-device run (data=2, fsdp=2) held to run A. The
+state's FSDP layout is checked without training (tests/train/test_builder.py). Every test here
+is marked slow.
 """
 
 import json
