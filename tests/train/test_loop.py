@@ -87,8 +87,7 @@ def test_run_writes_everything(run_a):
   assert len(evals) == 1 and evals[0]["step"] == STEPS
   assert all(k in evals[0] for k in ("eval/mae", "eval/abs_rel", "eval/tau"))
   assert (work / "pictures" / f"step_{STEPS:06d}_0.png").stat().st_size > 0
-  steps = sorted(int(p.name) for p in (work / "checkpoints").iterdir() if p.name.isdigit())
-  assert steps == list(range(2, STEPS + 1, 2))
+  assert _committed_steps(work) == list(range(2, STEPS + 1, 2))
   assert (work / "checkpoints" / str(STEPS) / "data" / "process_0-of-1.json").exists()
 
 
@@ -197,9 +196,9 @@ def _workdir_at_step(work_a, work, step):
   (work / "checkpoints").mkdir(parents=True)
   shutil.copytree(work_a / "checkpoints" / str(step), work / "checkpoints" / str(step))
   shutil.copy(work_a / "config.json", work / "config.json")
-  rows = [l for l in (work_a / "metrics.jsonl").read_text().splitlines()
-          if "loss" in json.loads(l) and json.loads(l)["step"] <= step]
-  (work / "metrics.jsonl").write_text("".join(l + "\n" for l in rows))
+  rows = [json.loads(l) for l in (work_a / "metrics.jsonl").read_text().splitlines()]
+  (work / "metrics.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows
+                                              if "loss" in r and r["step"] <= step))
 
 
 def test_sigterm_commits_the_step_reached_and_the_next_run_resumes_bit_identically(

@@ -107,14 +107,16 @@ def test_train_config_error_is_reported_as_a_user_error():
 # ------------------------------------------------------------------------------------------
 
 
+def _trace_events(log_dir):
+  """Every event of the traces (`*.trace.json.gz`) under `log_dir`."""
+  return [event for path in pathlib.Path(log_dir).rglob("*.trace.json.gz")
+          for event in json.loads(gzip.decompress(path.read_bytes()))["traceEvents"]]
+
+
 def _trace_steps(log_dir):
   """{step_num of every 'train' StepTraceAnnotation} of the traces under `log_dir`."""
-  steps = set()
-  for path in pathlib.Path(log_dir).rglob("*.trace.json.gz"):
-    for event in json.loads(gzip.decompress(path.read_bytes()))["traceEvents"]:
-      if event.get("name") == "train" and "step_num" in event.get("args", {}):
-        steps.add(int(event["args"]["step_num"]))
-  return steps
+  return {int(e["args"]["step_num"]) for e in _trace_events(log_dir)
+          if e.get("name") == "train" and "step_num" in e.get("args", {})}
 
 
 def test_profiler_traces_the_window_with_step_annotations(tmp_path):
@@ -161,8 +163,7 @@ def test_profiler_records_python_calls_only_when_asked(tmp_path, python_tracer):
   with profiler.step(1):
     x = _host_side_python_marker(jnp.zeros(()))
   profiler.step_done(1, x)
-  names = [e.get("name", "") for path in (tmp_path / "p").rglob("*.trace.json.gz")
-           for e in json.loads(gzip.decompress(path.read_bytes()))["traceEvents"]]
+  names = [e.get("name", "") for e in _trace_events(tmp_path / "p")]
   assert _trace_steps(tmp_path / "p") == {1}
   assert any("_host_side_python_marker" in n for n in names) == python_tracer
 
