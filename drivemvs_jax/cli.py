@@ -29,7 +29,6 @@ import sys
 from collections.abc import Mapping, Sequence
 from typing import Any, Callable, NoReturn
 
-from absl import app
 from absl import flags
 import ml_collections
 from ml_collections import config_flags
@@ -136,19 +135,58 @@ def absl_help_shows(doc: str | None, flag_names: Sequence[str],
     flag_values.register_flag_by_module(sys.argv[0], flag_values[flag_name])
 
 
+# absl's value errors: `flag --NAME=VALUE: DETAIL`.
+_FLAG_VALUE_ERROR = re.compile(r"^flag (--\S+?)=(.*?): (.*)$")
+
+
+def flag_error_message(error: BaseException) -> str:
+  """absl's flag error as one line, a boolean's in words: absl says `flag --x=maybe:
+  ('Non-boolean argument to boolean flag', 'maybe')`, the tuple of its ValueError."""
+  text = one_line(error)
+  match = _FLAG_VALUE_ERROR.match(text)
+  if match and "Non-boolean argument to boolean flag" in match.group(3):
+    return (f"{match.group(1)}={match.group(2)}: expected a boolean "
+            "(true or false, 1 or 0)")
+  required = re.search(r"Flag (--\S+) must have a value other than None", text)
+  if required:
+    return f"{required.group(1)} is required"
+  return text
+
+
+def missing_config_file(argv: Sequence[str], name: str = "config") -> str | None:
+  """Why the `--NAME FILE[:arg]` of argv cannot be loaded because FILE does not exist (one
+  line), or None. ml_collections defers that error to the config's first use, where it is a
+  traceback."""
+  value = _config_argument(argv, name)
+  if value is None:
+    return None
+  path = value.partition(":")[0]
+  return None if os.path.isfile(path) else f"--{name} {path}: no such file"
+
+
 def config_flags_parser(prog: str, name: str = "config"
                         ) -> Callable[[list[str]], list[str]]:
-  """A `flags_parser` for `app.run`: absl's own, except that an override of a missing config
-  field ends the program with `PROG: error: --config.a.b: no such config field (...)`."""
+  """A `flags_parser` for `app.run`: absl's, except that a flag error is one line `PROG:
+  error: ...` with exit status 2 (absl's own parser prints `FATAL Flags parsing error` and
+  exits with 1): a value its field cannot take (`--config.train.num_steps=abc`), an unknown
+  flag, a required flag left out, a `--config` file that does not exist and an override of a
+  missing config field (`--config.a.b: no such config field (...)`)."""
 
   def parse(argv: list[str]) -> list[str]:
     try:
-      return app.parse_flags_with_usage(argv)
-    except (AttributeError, KeyError):
-      message = unknown_override(argv, name)
+      rest = flags.FLAGS(argv)
+    except (AttributeError, KeyError, OSError):
+      # OSError: an override of a config whose file failed to load.
+      message = missing_config_file(argv, name) or unknown_override(argv, name)
       if message is None:
-        raise  # not a missing field: an internal error keeps its traceback
+        raise  # not the user's file or field: an internal error keeps its traceback
       usage_error(prog, message)
+    except flags.Error as error:
+      usage_error(prog, flag_error_message(error))
+    missing = missing_config_file(argv, name)
+    if missing is not None:
+      usage_error(prog, missing)
+    return rest
 
   return parse
 
@@ -238,5 +276,5 @@ def apply_overrides(config: ml_collections.ConfigDict, overrides: Sequence[str],
         usage_error(prog, message)
     raise  # every field exists: not the user's misspelling, keep the traceback
   except flags.Error as e:
-    usage_error(prog, e)
+    usage_error(prog, flag_error_message(e))
   return flag_values[name].value

@@ -11,6 +11,7 @@ import subprocess
 import sys
 
 import ml_collections
+import pytest
 
 from drivemvs_jax import cli
 
@@ -89,3 +90,47 @@ def test_train_py_names_the_mesh_that_does_not_fit_the_devices(tmp_path):
       "devices; set --config.mesh.data / fsdp / tensor to multiply to 8, or one of them to -1"
       ), proc.stderr[-3000:]
   assert not (tmp_path / "w" / "config.json").exists()
+
+
+def test_train_py_flag_errors_are_one_line_and_status_2(tmp_path):
+  """absl's own flag parser says `FATAL Flags parsing error` and exits with 1; ours names the
+  flag and what it takes. A value its boolean field cannot take, a --config file that does
+  not exist (with an override after it, which is where ml_collections first reads the file)."""
+  proc = _train("--config", ROOT / "configs" / "tiny.py", "--workdir", tmp_path / "w",
+                "--config.train.profile_python=maybe")
+  assert proc.returncode == 2, proc.stderr[-3000:]
+  assert "Traceback" not in proc.stderr and "FATAL" not in proc.stderr
+  assert _last_line(proc) == ("train.py: error: --config.train.profile_python=maybe: expected "
+                              "a boolean (true or false, 1 or 0)"), proc.stderr[-3000:]
+  missing = tmp_path / "no_such_config.py"
+  proc = _train("--config", f"{missing}:size=64x96", "--workdir", tmp_path / "w",
+                "--config.train.seed=1")
+  assert proc.returncode == 2, proc.stderr[-3000:]
+  assert "Traceback" not in proc.stderr
+  assert _last_line(proc) == f"train.py: error: --config {missing}: no such file", proc.stderr
+  assert not (tmp_path / "w").exists()
+
+
+def test_flag_error_messages_name_the_flag_and_what_it_takes():
+  from absl import flags  # pylint: disable=g-import-not-at-top
+  values = flags.FlagValues()
+  flags.DEFINE_boolean("fast", False, "", flag_values=values)
+  flags.DEFINE_integer("steps", 1, "", flag_values=values)
+  flags.DEFINE_string("out", None, "", flag_values=values)
+  flags.mark_flag_as_required("out", flag_values=values)
+  messages = []
+  for argv in (["p", "--fast=maybe", "--out=o"], ["p", "--steps=abc", "--out=o"], ["p"],
+               ["p", "--slow", "--out=o"]):
+    with pytest.raises(flags.Error) as excinfo:
+      values(argv)
+    values.unparse_flags()
+    messages.append(cli.flag_error_message(excinfo.value))
+  assert messages == [
+      "--fast=maybe: expected a boolean (true or false, 1 or 0)",
+      "flag --steps=abc: invalid literal for int() with base 10: 'abc'",
+      "--out is required",
+      "Unknown command line flag 'slow'"], messages
+  assert cli.missing_config_file(["p", "--config", "nowhere.py:size=3"]) == (
+      "--config nowhere.py: no such file")
+  assert cli.missing_config_file(["p", f"--config={__file__}:x"]) is None
+  assert cli.missing_config_file(["p", "--workdir", "w"]) is None
