@@ -43,6 +43,8 @@ def test_overrides_are_typed_as_their_fields_and_leave_the_input_alone():
      "you mean --config.model.dtype?)"),
     ("--config.foo=1", "prog: error: --config.foo: no such config field (config has no 'foo'; "),
     ("--config.model.planes=many", "prog: error: flag --config.model.planes=many: "),
+    ("--config.model.sky=maybe", "prog: error: --config.model.sky=maybe: expected a boolean "
+     "(true or false, 1 or 0)"),
 ])
 def test_a_bad_override_is_one_line_and_status_2(override, expected, capsys):
   with pytest.raises(SystemExit) as excinfo:
