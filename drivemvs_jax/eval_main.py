@@ -18,8 +18,8 @@ r"""Evaluates checkpoints and baselines on benchmark suites and robustness sweep
 workdir. Without `--suite` the config's `eval.suites` run. Suite names, config keys under
 `config.eval` (prompt_mode, depth_range, synthetic.gt, ...) and the output files are
 documented in `drivemvs_jax/eval/`. A bad suite, baseline or eval switch value prints one
-line naming it and the choices (no traceback) and exits with status 2, as does a config field
-that does not exist (`--config.eval.nonexistent=1`).
+line naming it and the choices (no traceback) and exits with status 2, as do a config field
+that does not exist (`--config.eval.nonexistent=1`) and a --workdir that is no run.
 """
 
 from absl import app
@@ -59,7 +59,9 @@ def main(argv):
   try:
     drive_eval.main(f.config, f.out, workdirs=f.workdir, baselines=f.baseline, suites=f.suite,
                     step=f.step)
-  except drive_eval.EvalConfigError as e:
+  except (drive_eval.EvalConfigError, FileNotFoundError) as e:
+    # A bad switch, or the user's --workdir / --config.eval.*_dir that is not there (the
+    # messages name them): one line, status 2, as predict.
     cli.usage_error(cli.prog_name(PROG), e)
 
 

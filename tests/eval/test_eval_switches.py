@@ -366,8 +366,13 @@ def test_bad_switch_values_are_one_line_errors(key, value, choices, tmp_path):
 @pytest.mark.parametrize("override,message", [
     ("--config.eval.depth_range=lidar", "eval.depth_range='lidar': expected one of auto"),
     ("--config.eval.no_such_switch=1", "--config.eval.no_such_switch"),
+    ("--workdir={tmp}/no_run", "--workdir {tmp}/no_run: not a directory (expected a training "
+     "run or an exported weights folder)"),
+    ("--workdir={tmp}", "{tmp}/checkpoints: no checkpoints (expected a training run's "
+     "workdir)"),
 ])
 def test_eval_py_prints_a_user_error_in_one_line(tmp_path, override, message):
+  override, message = (s.replace("{tmp}", str(tmp_path)) for s in (override, message))
   proc = subprocess.run(
       [sys.executable, str(ROOT / "eval.py"), "--config", str(ROOT / "configs" / "tiny.py"),
        "--baseline", "constant", "--out", str(tmp_path / "o"), override],
