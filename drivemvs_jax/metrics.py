@@ -25,6 +25,11 @@ farther than `radius` px (Chebyshev; the release's 5x5 max-pool = radius 2) from
 prompt pixel of the reference view (`near_prompt_mask`). Its keys carry an `_np` suffix
 (`mae_np`, `abs_rel_np`, `tau_np`, ..., `valid_px_np`).
 
+Metrics above the LiDAR's coverage (ours): `depth_metrics_above` evaluates the spec on GT pixels
+above the highest valid prompt pixel of their column in the reference view (every pixel of a
+column without one), `above_prompt_mask`: where a spinning LiDAR's top beam ends and a model
+must extrapolate (on dense GT a third of a driving image). Keys carry `_above`.
+
 Two TAEs, reported side by side under different keys:
 * `tae`: Video-Depth-Anything's `eval_tae.py` (REFERENCE §15.4), forward splatting; the choices
   are in `temporal_alignment_error`.
@@ -59,6 +64,11 @@ PERCENT_METRICS = ("abs_rel", "tau", "delta2", "delta3")
 # Suffix of the metrics on pixels away from the prompts (`depth_metrics_np`).
 NP_SUFFIX = "_np"
 NP_METRIC_NAMES = tuple(k + NP_SUFFIX for k in METRIC_NAMES)
+# Suffix of the metrics above each column's top prompt pixel (`depth_metrics_above`).
+ABOVE_SUFFIX = "_above"
+ABOVE_METRIC_NAMES = tuple(k + ABOVE_SUFFIX for k in METRIC_NAMES)
+# The region families MetricAccumulator takes beside the plain metrics.
+REGION_SUFFIXES = (NP_SUFFIX, ABOVE_SUFFIX)
 # The release's exclusion radius around prompt pixels: a 5x5 max-pool (RELEASE §10).
 NEAR_PROMPT_RADIUS = 2
 # The release's occlusion tolerance of `tae_tol` (RELEASE §10); our key is `tae_release_tol`.
@@ -265,6 +275,51 @@ def depth_metrics_np(pred: Array, gt: Array, mask: Array | None = None,
     keep = far if keep is None else keep & far
   plain = depth_metrics(pred, gt, keep, min_depth=min_depth, max_depth=max_depth)
   return {k + NP_SUFFIX: v for k, v in plain.items()}
+
+
+def above_prompt_mask(prompt: Array) -> np.ndarray:
+  """Pixels above the highest valid prompt pixel of their column (all of a column without one).
+
+  Args:
+    prompt: `[..., H, W]` sparse depth (m); valid where finite and > 0.
+
+  Returns:
+    `[..., H, W]` bool.
+  """
+  prompt = np.asarray(prompt)
+  if prompt.ndim < 2:
+    raise ValueError(f"above_prompt_mask: prompt needs [..., H, W], got {prompt.shape}")
+  with np.errstate(invalid="ignore"):
+    valid = np.isfinite(prompt) & (prompt > 0)
+  height = prompt.shape[-2]
+  top = np.where(valid.any(-2), valid.argmax(-2), height)  # [..., W] first row with a return
+  rows = np.arange(height).reshape((height, 1))
+  return rows < top[..., None, :]
+
+
+def depth_metrics_above(pred: Array, gt: Array, prompt: Array, mask: Array | None = None, *,
+                        min_depth: float = conventions.EVAL_MIN_DEPTH,
+                        max_depth: float | None = None) -> dict[str, np.ndarray]:
+  """`depth_metrics` on GT pixels above each column's top prompt pixel (`above_prompt_mask`).
+
+  Args:
+    pred: `[..., h, w]` predicted depth (m), nearest-upsampled to the GT size if it differs.
+    gt: `[..., H, W]` ground-truth depth (m).
+    prompt: `[..., H, W]` prompt depth of the reference view at the GT resolution.
+    mask: optional `[..., H, W]` bool, ANDed with the GT validity.
+
+  Returns:
+    dict of `[...]` float64 arrays keyed `ABOVE_METRIC_NAMES` and `valid_px_above`.
+  """
+  prompt = np.asarray(prompt)
+  if prompt.shape != np.shape(gt):
+    raise ValueError(f"depth_metrics_above: prompt shape {prompt.shape} != gt shape "
+                     f"{np.shape(gt)}")
+  keep = above_prompt_mask(prompt)
+  if mask is not None:
+    keep = keep & np.asarray(mask, dtype=bool)
+  plain = depth_metrics(pred, gt, keep, min_depth=min_depth, max_depth=max_depth)
+  return {k + ABOVE_SUFFIX: v for k, v in plain.items()}
 
 
 # ------------------------------------------------------------------------------------------
@@ -635,7 +690,9 @@ class MetricAccumulator:
 
     Args:
       metrics: dict with METRIC_NAMES and `valid_px`, each `[...]` (flattened in C order);
-        optionally also all of NP_METRIC_NAMES and `valid_px_np` (`depth_metrics_np`).
+        optionally also a whole region family per REGION_SUFFIXES: NP_METRIC_NAMES and
+        `valid_px_np` (`depth_metrics_np`), ABOVE_METRIC_NAMES and `valid_px_above`
+        (`depth_metrics_above`).
       meta: optional per-image host metadata (scene id, frame id, condition), one dict per image
         in the same flattened order; its keys become CSV columns.
     """
@@ -643,13 +700,16 @@ class MetricAccumulator:
     if missing:
       raise KeyError(f"MetricAccumulator.add: metrics lack keys {missing}")
     keys = METRIC_NAMES + ("valid_px",)
-    np_keys = NP_METRIC_NAMES + ("valid_px" + NP_SUFFIX,)
-    present_np = [k for k in np_keys if k in metrics]
-    if present_np and len(present_np) != len(np_keys):
-      raise KeyError(f"MetricAccumulator.add: metrics lack keys "
-                     f"{[k for k in np_keys if k not in metrics]}")
-    if present_np:
-      keys = keys + np_keys
+    regions = []
+    for suffix in REGION_SUFFIXES:
+      region_keys = tuple(k + suffix for k in METRIC_NAMES) + ("valid_px" + suffix,)
+      present = [k for k in region_keys if k in metrics]
+      if present and len(present) != len(region_keys):
+        raise KeyError(f"MetricAccumulator.add: metrics lack keys "
+                       f"{[k for k in region_keys if k not in metrics]}")
+      if present:
+        keys = keys + region_keys
+        regions.append(suffix)
     flat = {k: np.asarray(metrics[k], dtype=np.float64).reshape(-1) for k in keys}
     num = flat["valid_px"].shape[0]
     if any(v.shape[0] != num for v in flat.values()):
@@ -663,9 +723,8 @@ class MetricAccumulator:
     for i in range(num):
       row: dict[str, Any] = dict(meta[i]) if meta is not None else {}
       row.update({k: float(flat[k][i]) for k in flat})
-      row["valid_px"] = int(round(flat["valid_px"][i]))
-      if present_np:
-        row["valid_px_np"] = int(round(flat["valid_px_np"][i]))
+      for count in ["valid_px"] + ["valid_px" + suffix for suffix in regions]:
+        row[count] = int(round(flat[count][i]))
       self._rows.append(row)
 
   def add_tae(self, sequence_id: str, tae_percent: float | None, key: str = "tae"):
@@ -695,7 +754,8 @@ class MetricAccumulator:
     """Frame averages over images with valid pixels, counts, and the mean TAEs over sequences.
 
     Keys: METRIC_NAMES, `num_images`, `num_images_skipped`; with *_np rows also NP_METRIC_NAMES
-    (over the images with `valid_px_np > 0`) and `num_images_np`; per recorded TAE key `k`:
+    (over the images with `valid_px_np > 0`) and `num_images_np`, likewise `*_above`; per
+    recorded TAE key `k`:
     `k` and (for "tae") `num_sequences` or (release keys) `num_sequences_k` and
     `num_sequences_k_skipped`.
     """
@@ -705,11 +765,13 @@ class MetricAccumulator:
       out[k] = float(np.mean([r[k] for r in used])) if used else 0.0
     out["num_images"] = len(used)
     out["num_images_skipped"] = len(self._rows) - len(used)
-    if any("valid_px_np" in r for r in self._rows):
-      used_np = [r for r in self._rows if r.get("valid_px_np", 0) > 0]
-      for k in NP_METRIC_NAMES:
-        out[k] = float(np.mean([r[k] for r in used_np])) if used_np else 0.0
-      out["num_images_np"] = len(used_np)
+    for suffix in REGION_SUFFIXES:
+      if any("valid_px" + suffix in r for r in self._rows):
+        used_region = [r for r in self._rows if r.get("valid_px" + suffix, 0) > 0]
+        for k in METRIC_NAMES:
+          out[k + suffix] = (float(np.mean([r[k + suffix] for r in used_region]))
+                             if used_region else 0.0)
+        out["num_images" + suffix] = len(used_region)
     for key, entries in self._tae.items():
       values = [t for _, t in entries if t is not None]
       if not entries:
@@ -728,8 +790,9 @@ class MetricAccumulator:
     """Writes one row per image (`path` any epath). Columns: metadata keys (first-seen order),
     then metrics."""
     metric_cols = list(METRIC_NAMES) + ["valid_px"]
-    if any("valid_px_np" in r for r in self._rows):
-      metric_cols += list(NP_METRIC_NAMES) + ["valid_px_np"]
+    for suffix in REGION_SUFFIXES:
+      if any("valid_px" + suffix in r for r in self._rows):
+        metric_cols += [k + suffix for k in METRIC_NAMES] + ["valid_px" + suffix]
     meta_cols: list[str] = []
     for r in self._rows:
       for k in r:

@@ -1,5 +1,6 @@
 """Every config file loads with its arguments, and the paper mixture names missing folders."""
 
+import functools
 import importlib.util
 import pathlib
 
@@ -50,6 +51,19 @@ def test_ablations_flip_exactly_their_switch():
   assert not load("configs/ablations/std_off.py").model.decoder.temporal
   assert load("configs/ablations/no_temporal_loss.py").loss.beta == 0.0
   assert load("configs/mvsanywhere.py", "size=tiny").model.cost_volume.pacv is False
+  # The ablations of the prompt pathways and the nearest-fill variant: one switch each.
+  flipped = {"refiner_off": ("model", "prompt_refiner", "enabled"),
+             "transfer_off": ("model", "transfer_source_prompts"),
+             "clip_aug_off": ("data", "clip_consistent"),
+             "nearest_fill": ("model", "prompt_refiner", "nearest_fill")}
+  base_dict = base.to_dict()
+  for name, key in flipped.items():
+    other = load(f"configs/ablations/{name}.py").to_dict()
+    get = lambda d: functools.reduce(lambda x, k: x[k], key, d)
+    assert get(other) != get(base_dict), name
+    set_back = functools.reduce(lambda x, k: x[k], key[:-1], other)
+    set_back[key[-1]] = get(base_dict)
+    assert other == base_dict, name
 
 
 def test_release_tiny_is_tiny_with_the_release_model():

@@ -267,6 +267,34 @@ def test_depth_metrics_np_hand_computed():
     metrics.depth_metrics_np(pred, gt, prompt=prompt[:, :4])
 
 
+def test_above_prompt_mask_and_metrics_hand_computed():
+  """Column 0 has returns at rows 2 and 4 (rows 0-1 above), column 1 at row 0 (nothing above),
+  column 2 none (the whole column), column 3 a NaN and a 0 (no return: whole column)."""
+  prompt = np.zeros((5, 4))
+  prompt[2, 0], prompt[4, 0], prompt[0, 1] = 3.0, 6.0, 2.0
+  prompt[1, 3] = np.nan
+  want = np.zeros((5, 4), bool)
+  want[:2, 0] = True
+  want[:, 2] = want[:, 3] = True
+  np.testing.assert_array_equal(metrics.above_prompt_mask(prompt), want)
+  np.testing.assert_array_equal(metrics.above_prompt_mask(np.stack([prompt, 0 * prompt])),
+                                np.stack([want, np.ones_like(want)]))
+  gt = np.full((5, 4), 10.0)
+  pred = gt.copy()
+  pred[0, 0] = 14.0       # above: |err| 4, ratio 1.4
+  pred[3, 1] = 100.0      # below column 1's return: not counted
+  pred[4, 2] = 12.0       # above (column without returns): |err| 2, ratio 1.2
+  gt[0, 3] = 0.0          # invalid GT: not counted
+  m = metrics.depth_metrics_above(pred, gt, prompt)
+  assert set(m) == set(metrics.ABOVE_METRIC_NAMES) | {"valid_px_above"}
+  assert m["valid_px_above"] == 2 + 5 + 4
+  np.testing.assert_allclose(m["mae_above"], 6.0 / 11, rtol=1e-12)
+  np.testing.assert_allclose(m["abs_rel_above"], 100 * 0.6 / 11, rtol=1e-12)
+  np.testing.assert_allclose(m["tau_above"], 100 * 10 / 11, rtol=1e-12)
+  with pytest.raises(ValueError, match="prompt shape"):
+    metrics.depth_metrics_above(pred, gt, prompt[:, :3])
+
+
 def test_accumulator_reports_np_and_release_tae_keys(tmp_path):
   gt = np.full((2, 3, 6), 4.0)
   pred = gt.copy()
@@ -274,7 +302,8 @@ def test_accumulator_reports_np_and_release_tae_keys(tmp_path):
   prompt = np.zeros((2, 3, 6))
   prompt[:, 1, 0] = 4.0
   acc = metrics.MetricAccumulator()
-  acc.add({**metrics.depth_metrics(pred, gt), **metrics.depth_metrics_np(pred, gt, None, prompt)})
+  acc.add({**metrics.depth_metrics(pred, gt), **metrics.depth_metrics_np(pred, gt, None, prompt),
+           **metrics.depth_metrics_above(pred, gt, prompt)})
   acc.add_tae("a", 2.0)
   acc.add_tae("a", 1.0, key="tae_release")
   acc.add_tae("b", 3.0, key="tae_release")
@@ -283,13 +312,21 @@ def test_accumulator_reports_np_and_release_tae_keys(tmp_path):
   np.testing.assert_allclose(s["mae"], 0.5 * 1.0 / 18)
   np.testing.assert_allclose(s["mae_np"], 0.5 * 1.0 / 9)
   assert s["num_images_np"] == 2
+  # Above row 1 of column 0 and in columns 1-5 (no returns): pred[0, 2, 5] counts, 16 px each.
+  np.testing.assert_allclose(s["mae_above"], 0.5 * 1.0 / 16)
+  assert s["num_images_above"] == 2
   assert s["tae"] == 2.0 and s["num_sequences"] == 1
   assert s["tae_release"] == 2.0 and s["num_sequences_tae_release"] == 2
   assert s["num_sequences_tae_release_skipped"] == 1 and "tae_release_tol" not in s
   acc.write_csv(tmp_path / "f.csv")
   with open(tmp_path / "f.csv") as f:
     header = next(csv.reader(f))
-  assert header[-1] == "valid_px_np" and header[0] == "mae"
+  assert header[0] == "mae" and header.index("valid_px_np") < header.index("mae_above")
+  assert header[-1] == "valid_px_above"
+  with pytest.raises(KeyError, match="valid_px_above"):
+    acc.add({**metrics.depth_metrics(pred, gt),
+             **{k: v for k, v in metrics.depth_metrics_above(pred, gt, prompt).items()
+                if k != "valid_px_above"}})
   with pytest.raises(ValueError, match="key"):
     acc.add_tae("a", 1.0, key="tae_tol")
   with pytest.raises(ValueError, match="None"):

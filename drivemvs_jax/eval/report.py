@@ -12,18 +12,19 @@ Outputs in `out_dir`
   `"synthetic[src_only]"` (with `all` one key per mode, `"synthetic[both]"` ...
   `"synthetic[none]"`). `metrics` holds `MAE` (m), `AbsRel` (%), `tau` (% of pixels with
   max(d/gt, gt/d) < 1.25), `MAE_np`, `AbsRel_np`, `tau_np` (the same away from the reference
-  prompts), `TAE` (%, VDA-style: integer pixels, round-and-splat, as before; also under
-  `TAE_vda`), `TAE_release` and `TAE_release_tol` (%, the release's corrected TAE without and
+  prompts), `MAE_above`, `AbsRel_above`, `tau_above` (the same above each column's top
+  return of the reference prompt, where the LiDAR does not reach), `TAE` (%, VDA-style:
+  integer pixels, round-and-splat, as before; also under `TAE_vda`), `TAE_release` and `TAE_release_tol` (%, the release's corrected TAE without and
   with the 0.25 tolerance, the mean over all frame pairs with a comparable pixel, counted in
   `TAE_release_pairs`), `frames` (images with valid GT), `frames_skipped`, `frames_np`,
-  `sequences`, `delta2`, `delta3` (%), `rmse` (m), `sq_rel` (m), `prompt_mode`, `depth_range`
+  `frames_above`, `sequences`, `delta2`, `delta3` (%), `rmse` (m), `sq_rel` (m), `prompt_mode`, `depth_range`
   (the rule asked for), and for sweep settings the swept value (`beams` / `occlusion`).
   Setting keys are `"64"`, `"32"`, ... (beams) and `"0"`, `"0.25"`, ... (occlusion ratio).
 * `frames.csv`: one row per (suite, setting, predictor, prompt mode, frame): source, scene,
   frame id, t, clip, condition, `N` and `T` (sources and clip length), `d_min`, `d_max` and
   `range_rule` (the clip's depth range and the rule actually used: prompt / heuristic / gt /
   fixed; NaN and 'mvsanywhere' or 'release' for a model that computes its own range), the
-  per-image metrics and their `*_np` twins.
+  per-image metrics and their `*_np` and `*_above` twins.
 * `pictures/<suite>[/<setting>]/<scene>_<frame>.png`: image | prompt overlay | GT on top, then
   per predictor: depth | relative-error map | numbers; fixed colour scales
   (`drivemvs_jax.visualize`: inverse depth on 1-80 m, error 0-25 %).
@@ -48,9 +49,11 @@ Arrays = Mapping[str, np.ndarray]
 def summary_json(summary: Mapping[str, Any]) -> dict[str, Any]:
   out: dict[str, Any] = {"MAE": summary["mae"], "AbsRel": summary["abs_rel"],
                          "tau": summary["tau"]}
-  if "mae_np" in summary:
-    out.update({"MAE_np": summary["mae_np"], "AbsRel_np": summary["abs_rel_np"],
-                "tau_np": summary["tau_np"]})
+  for suffix in metrics_lib.REGION_SUFFIXES:
+    if "mae" + suffix in summary:
+      out.update({"MAE" + suffix: summary["mae" + suffix],
+                  "AbsRel" + suffix: summary["abs_rel" + suffix],
+                  "tau" + suffix: summary["tau" + suffix]})
   if "tae" in summary:
     out["TAE"] = summary["tae"]          # VDA-style; the key is kept for compatibility
     out["TAE_vda"] = summary["tae"]
@@ -60,8 +63,9 @@ def summary_json(summary: Mapping[str, Any]) -> dict[str, Any]:
     out["TAE_release_pairs"] = int(summary.get("num_sequences_tae_release", 0))
   out["frames"] = int(summary["num_images"])
   out["frames_skipped"] = int(summary["num_images_skipped"])
-  if "num_images_np" in summary:
-    out["frames_np"] = int(summary["num_images_np"])
+  for suffix in metrics_lib.REGION_SUFFIXES:
+    if "num_images" + suffix in summary:
+      out["frames" + suffix] = int(summary["num_images" + suffix])
   out["sequences"] = int(summary.get("num_sequences", 0))
   for k in ("delta2", "delta3", "rmse", "sq_rel"):
     out[k] = summary[k]

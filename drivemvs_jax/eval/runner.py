@@ -177,6 +177,7 @@ def evaluate_setting(predictors: Mapping[str, Predictor], setting: Setting,
         depth = _check_output(name, mode_desc, predictor.predict(arrays), gt.shape)
         m = metrics_lib.depth_metrics(depth, gt)
         m.update(metrics_lib.depth_metrics_np(depth, gt, prompt=ref_prompt, radius=np_radius))
+        m.update(metrics_lib.depth_metrics_above(depth, gt, ref_prompt))
         own_range = getattr(predictor, "uses_batch_range", True)
         rows = [dict(r, predictor=name, prompt_mode=mode,
                      d_min=float(ranges[j // t_size, 0]) if own_range else float("nan"),

@@ -136,7 +136,8 @@ class DriveMVS(nn.Module):
       self.prompt_refiner = prompt_refiner_lib.PromptRefiner(
           hidden=rcfg.get("hidden", 64), levels=rcfg.get("levels", 7),
           feature_proj=rcfg.get("feature_proj", 32),
-          max_residual=rcfg.get("max_residual", 8.0), dtype=jnp.float32)
+          max_residual=rcfg.get("max_residual", 8.0),
+          nearest_fill=rcfg.get("nearest_fill", False), dtype=jnp.float32)
 
   def __call__(self, batch: Mapping[str, Array], *, train: bool = False,
                depth_range_mode: str = "batch", num_refinement_steps: int = 0,

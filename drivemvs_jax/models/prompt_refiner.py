@@ -17,6 +17,15 @@ that prediction, in the same logit space:
    pixel), softmax over [blends, keep], correction = sum(weights * means) + free term,
    refined = prediction + correction.
 
+Our extension, off by default (`nearest_fill`, not in the release; docs/DECISIONS.md "The
+refiner's nearest-fill map"): one more map, the residual to the nearest prompt sample (the
+reference view's return where it has one, else the transferred one; `geometry.nearest_fill`,
+Euclidean in pixels) with density 1 wherever the image has a prompt, and the CNN also sees
+log1p(distance to that sample) / log1p(max(H, W)) (1 without prompts). With its blend weight
+near 1 a pixel takes the nearest return's depth, which is what `densify_nearest` does above
+the LiDAR's top beam, where the pyramid's coarse means only carry an offset of the prediction.
+Its head bias starts at 0, as the keep logit.
+
 Init (the release's): the head conv's kernel is 0 and its bias is clip(linspace(-3, 3, L),
 max=1) per kind, keep 0, free 0. Without prompts every mean is 0 and every blend is masked, so
 at init the refined logit equals the prediction exactly; after training the free term still acts
@@ -35,6 +44,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from drivemvs_jax.geometry import nearest_fill as nearest_fill_lib
 from drivemvs_jax.models import layers
 
 Array = Any
@@ -77,10 +87,12 @@ def residual_pyramid(residual: Array, mask: Array, levels: int) -> Tuple[Array, 
   return jnp.concatenate(means, -1), jnp.concatenate(densities, -1)
 
 
-def head_bias_init(levels: int, kinds: int) -> np.ndarray:
-  """The release's head bias: clip(linspace(-3, 3, L), max=1) per kind, keep 0, free 0."""
+def head_bias_init(levels: int, kinds: int, fill_maps: int = 0) -> np.ndarray:
+  """The release's head bias: clip(linspace(-3, 3, L), max=1) per kind, then 0 per nearest-fill
+  map (ours), keep 0, free 0."""
   level_bias = np.minimum(np.linspace(-3.0, 3.0, levels, dtype=np.float32), 1.0)
-  return np.concatenate([np.tile(level_bias, kinds), np.zeros(2, np.float32)]).astype(np.float32)
+  return np.concatenate([np.tile(level_bias, kinds),
+                         np.zeros(fill_maps + 2, np.float32)]).astype(np.float32)
 
 
 class ResidualBlock(nn.Module):
@@ -117,6 +129,7 @@ class PromptRefiner(nn.Module):
     max_residual: residual clip (logit units).
     input_gain: factor on the means before the CNN (residuals are ~0.1 in logit space).
     groups: GroupNorm groups (hidden must be a multiple).
+    nearest_fill: add the nearest-prompt map and the distance input (ours, module docstring).
     dtype: the CNN's compute dtype.
   Params: feature_proj, stem, blocks_{0..3} (norm1, conv1, norm2, conv2), head_norm, head_conv.
   """
@@ -127,6 +140,7 @@ class PromptRefiner(nn.Module):
   max_residual: float = 8.0
   input_gain: float = 10.0
   groups: int = 8
+  nearest_fill: bool = False
   dtype: Dtype = jnp.float32
 
   @nn.compact
@@ -143,10 +157,13 @@ class PromptRefiner(nn.Module):
 
     Returns:
       (refined [B,H,W] float32, aux) with aux `residuals [B,H,W,K]`, `pyramid_means` and
-      `pyramid_densities` [B,H,W,K*L] (kind-major, √density), `feature_proj [B,h,w,P]`
-      (before the resize), `stem_input [B,H,W,P+1+2KL]`, `stem_out`, `block_{i}_out`
-      [B,H,W,hidden], `head_out [B,H,W,KL+2]`, `blend_weights [B,H,W,KL+1]` (last = keep),
-      `correction [B,H,W]`.
+      `pyramid_densities` [B,H,W,M] (M = K*L, kind-major, √density; with `nearest_fill` M =
+      K*L+1, the last map the nearest-prompt residual and its 0/1 density),
+      `feature_proj [B,h,w,P]` (before the resize), `stem_input [B,H,W,P+1+2M(+1)]` (the
+      distance feature last with `nearest_fill`), `stem_out`, `block_{i}_out` [B,H,W,hidden],
+      `head_out [B,H,W,M+2]`, `blend_weights [B,H,W,M+1]` (last = keep), `correction [B,H,W]`;
+      with `nearest_fill` also `fill_logit`, `fill_distance [B,H,W]` (px, inf without
+      prompts).
     """
     if self.hidden % self.groups:
       raise ValueError(f"prompt_refiner.hidden={self.hidden}: expected a multiple of the "
@@ -156,7 +173,7 @@ class PromptRefiner(nn.Module):
     if prompt_logits.shape != (b, h, w, k) or prompt_masks.shape != (b, h, w, k):
       raise ValueError(f"PromptRefiner: prompt_logits {prompt_logits.shape} and prompt_masks "
                        f"{prompt_masks.shape} must be [B,H,W,K] = {(b, h, w, k)}")
-    num_maps = k * self.levels
+    num_maps = k * self.levels + (1 if self.nearest_fill else 0)
     prediction = prediction.astype(jnp.float32)
     aux: Dict[str, Array] = {}
 
@@ -169,7 +186,24 @@ class PromptRefiner(nn.Module):
       residuals.append(residual)
       means.append(mean)
       densities.append(density)
-    means = jnp.concatenate(means, -1)  # [B,H,W,K*L]
+    extra_inputs = []
+    if self.nearest_fill:
+      # One prompt: the reference's own return where it has one, else the transferred one.
+      masks = prompt_masks.astype(jnp.float32) > 0
+      merged_mask = jnp.any(masks, -1)
+      merged = prompt_logits[..., k - 1].astype(jnp.float32)
+      for kind in range(k - 2, -1, -1):
+        merged = jnp.where(masks[..., kind], prompt_logits[..., kind].astype(jnp.float32), merged)
+      fill, distance = nearest_fill_lib.nearest_fill(merged, merged_mask)
+      has_fill = jnp.isfinite(distance)
+      fill_residual = jnp.where(has_fill, jnp.clip(fill - prediction, -self.max_residual,
+                                                   self.max_residual), 0.0)
+      means.append(fill_residual[..., None])
+      densities.append(has_fill.astype(jnp.float32)[..., None])
+      extra_inputs.append(jnp.where(has_fill, jnp.log1p(jnp.where(has_fill, distance, 0.0)) /
+                                    np.log1p(max(h, w)), 1.0)[..., None])
+      aux.update(fill_logit=fill, fill_distance=distance)
+    means = jnp.concatenate(means, -1)  # [B,H,W,M]
     densities = jnp.concatenate(densities, -1)
     aux.update(residuals=jnp.stack(residuals, -1), pyramid_means=means,
                pyramid_densities=densities)
@@ -179,7 +213,7 @@ class PromptRefiner(nn.Module):
     aux["feature_proj"] = feats
     feats = layers.resize_bilinear_to_size(feats.astype(jnp.float32), (h, w))
     x = jnp.concatenate([feats, jnp.clip(prediction, -PREDICTION_CLIP, PREDICTION_CLIP)[..., None],
-                         means * self.input_gain, densities], -1)
+                         means * self.input_gain, densities] + extra_inputs, -1)
     aux["stem_input"] = x
     x = layers.Conv(self.hidden, 3, 1, 1, name="stem", dtype=self.dtype)(x)
     aux["stem_out"] = x
@@ -188,7 +222,7 @@ class PromptRefiner(nn.Module):
       aux[f"block_{i}_out"] = x
     x = nn.GroupNorm(num_groups=self.groups, epsilon=1e-5, dtype=self.dtype,
                      use_fast_variance=False, name="head_norm")(x)
-    bias = head_bias_init(self.levels, k)
+    bias = head_bias_init(self.levels, k, 1 if self.nearest_fill else 0)
     out = layers.Conv(num_maps + 2, 3, 1, 1, name="head_conv", dtype=self.dtype,
                       kernel_init=nn.initializers.zeros_init(),
                       bias_init=lambda *_: jnp.asarray(bias))(nn.gelu(x, approximate=False))

@@ -98,8 +98,10 @@ def _base(embed_dim: int, heads: int, planes: int, dpt_features: int,
   c.modality_dropout = ml_collections.ConfigDict(dict(metric=0.5, mono=0.5))
   # The release's output-space prompt refiner on s0 (models/prompt_refiner.py; params
   # `prompt_refiner`). Off for checkpoints made before it existed (no key = disabled).
+  # `nearest_fill`: our extra nearest-prompt map (not in the release; no key = off).
   c.prompt_refiner = ml_collections.ConfigDict(dict(
-      enabled=False, hidden=64, feature_proj=32, levels=7, max_residual=8.0))
+      enabled=False, hidden=64, feature_proj=32, levels=7, max_residual=8.0,
+      nearest_fill=False))
   return c
 
 

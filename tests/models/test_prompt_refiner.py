@@ -329,3 +329,82 @@ def test_per_frame_remat_gives_the_same_params_outputs_and_gradients():
   np.testing.assert_allclose(float(value_remat), float(value_plain), rtol=1e-6)
   for a, b in zip(jax.tree.leaves(g_remat), jax.tree.leaves(g_plain)):
     np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=1e-4, atol=1e-5)
+
+
+# ------------------------------------------------------------------------------------------
+# Our nearest-fill map (`nearest_fill=True`, not in the release)
+# ------------------------------------------------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def with_fill():
+  args = _hand_built()
+  model = prompt_refiner.PromptRefiner(hidden=16, nearest_fill=True)
+  variables = _init(model, *args)
+  return dict(args=args, model=model, variables=variables,
+              out=jax.jit(model.apply)(variables, *args))
+
+
+def test_fill_map_is_the_nearest_prompt_residual(with_fill):
+  """The fill map against a float64 brute-force nearest search over the hand-built prompts
+  (a reference and a transferred return at one pixel: the reference's value wins there)."""
+  pred, feats, logits, masks = with_fill["args"]
+  refined, aux = with_fill["out"]
+  pts = [(y, x, k) for y, x, k in zip(*np.nonzero(masks[0]))]
+  yy, xx = np.mgrid[0:H, 0:W]
+  d2 = np.stack([(yy - y) ** 2 + (xx - x) ** 2 for y, x, _ in pts], -1).astype(np.float64)
+  nearest = np.argmin(d2, -1)
+  fill = np.array([logits[0, y, x, k] for y, x, k in pts], np.float64)[nearest]
+  residual = np.clip(fill - pred[0], -8.0, 8.0)
+  np.testing.assert_allclose(np.asarray(aux["fill_distance"])[0], np.sqrt(d2.min(-1)), atol=1e-5)
+  np.testing.assert_allclose(np.asarray(aux["pyramid_means"])[0, ..., NUM_MAPS], residual,
+                             rtol=0, atol=1e-6)
+  np.testing.assert_array_equal(np.asarray(aux["pyramid_densities"])[0, ..., NUM_MAPS], 1.0)
+  # The release's maps are unchanged by the extra one.
+  _, aux_plain = jax.jit(prompt_refiner.PromptRefiner(hidden=16).apply)(
+      _init(prompt_refiner.PromptRefiner(hidden=16), pred, feats, logits, masks),
+      pred, feats, logits, masks)
+  np.testing.assert_array_equal(np.asarray(aux["pyramid_means"])[..., :NUM_MAPS],
+                                np.asarray(aux_plain["pyramid_means"]))
+  # At init (head kernel 0) the blend is the softmax of the head bias: the fill map's logit 0.
+  dens = np.asarray(aux["pyramid_densities"])[0].astype(np.float64)
+  means = np.asarray(aux["pyramid_means"])[0].astype(np.float64)
+  bias = np.concatenate([np.tile(np.minimum(np.linspace(-3.0, 3.0, LEVELS), 1.0), KINDS), [0.0]])
+  logit_all = np.concatenate([np.where(dens <= 0, -1e4, bias), np.zeros(dens.shape[:-1] + (1,))],
+                             -1)
+  weights = np.exp(logit_all - logit_all.max(-1, keepdims=True))
+  weights /= weights.sum(-1, keepdims=True)
+  np.testing.assert_allclose(np.asarray(refined)[0],
+                             pred[0] + np.sum(weights[..., :-1] * means, -1), rtol=0, atol=2e-6)
+
+
+def test_fill_map_takes_the_reference_return_where_both_kinds_have_one():
+  pred, feats, logits, masks = _hand_built()
+  logits[0, 5, 7, 1], masks[0, 5, 7, 1] = 0.3 - 2.0, 1.0  # a transferred return under the ref's
+  model = prompt_refiner.PromptRefiner(hidden=16, nearest_fill=True)
+  _, aux = jax.jit(model.apply)(_init(model, pred, feats, logits, masks), pred, feats, logits,
+                                masks)
+  assert float(np.asarray(aux["fill_logit"])[0, 5, 7]) == pytest.approx(0.3 + 0.25)
+  assert float(np.asarray(aux["fill_logit"])[0, 6, 8]) == pytest.approx(0.3 + 0.25)
+
+
+def test_fill_map_params_and_identity_without_prompts():
+  pred, feats, logits, masks = _hand_built()
+  model = prompt_refiner.PromptRefiner(hidden=16, nearest_fill=True)
+  params = {"/".join(k): v for k, v in
+            common.flatten_tree(_init(model, pred, feats, logits, masks)["params"]).items()}
+  # Inputs: features, prediction, M = K*L + 1 means and densities, the distance feature.
+  assert params["stem/kernel"].shape == (3, 3, 32 + 1 + 2 * (NUM_MAPS + 1) + 1, 16)
+  np.testing.assert_array_equal(params["head_conv/bias"],
+                                [-3, -2, -1, 0, 1, 1, 1, -3, -2, -1, 0, 1, 1, 1, 0, 0, 0])
+  # Without any prompt the fill map is masked like the others: the refiner is the identity.
+  rng = np.random.default_rng(7)
+  p = rng.normal(0.0, 2.0, (2, 16, 24)).astype(np.float32)
+  f = rng.standard_normal((2, 8, 12, 8)).astype(np.float32)
+  lg = rng.normal(0.0, 3.0, (2, 16, 24, KINDS)).astype(np.float32)
+  mk = np.zeros_like(lg)
+  refined, aux = jax.jit(model.apply)(_init(model, p, f, lg, mk), p, f, lg, mk)
+  np.testing.assert_array_equal(np.asarray(refined), p)
+  assert np.all(np.isinf(np.asarray(aux["fill_distance"])))
+  stem_in = np.asarray(aux["stem_input"])
+  np.testing.assert_array_equal(stem_in[..., -1], 1.0)  # distance feature without prompts
