@@ -221,6 +221,12 @@ def depth_metrics_jnp(pred: Array, gt: Array, mask: Array | None = None, *,
 # ------------------------------------------------------------------------------------------
 
 
+def _valid_prompt(prompt: np.ndarray) -> np.ndarray:
+  """Prompt pixels with a return: finite and > 0 (NaN compares quietly)."""
+  with np.errstate(invalid="ignore"):
+    return np.isfinite(prompt) & (prompt > 0)
+
+
 def near_prompt_mask(prompt: Array, radius: int = NEAR_PROMPT_RADIUS) -> np.ndarray:
   """Pixels within Chebyshev distance `radius` of a valid prompt pixel.
 
@@ -240,8 +246,7 @@ def near_prompt_mask(prompt: Array, radius: int = NEAR_PROMPT_RADIUS) -> np.ndar
   radius = int(radius)
   if radius < 0:
     raise ValueError(f"near_prompt_mask: radius must be >= 0, got {radius}")
-  with np.errstate(invalid="ignore"):
-    valid = np.isfinite(prompt) & (prompt > 0)
+  valid = _valid_prompt(prompt)
   size = (1,) * (prompt.ndim - 2) + (2 * radius + 1, 2 * radius + 1)
   return ndimage.maximum_filter(valid, size=size, mode="constant", cval=False)
 
@@ -289,8 +294,7 @@ def above_prompt_mask(prompt: Array) -> np.ndarray:
   prompt = np.asarray(prompt)
   if prompt.ndim < 2:
     raise ValueError(f"above_prompt_mask: prompt needs [..., H, W], got {prompt.shape}")
-  with np.errstate(invalid="ignore"):
-    valid = np.isfinite(prompt) & (prompt > 0)
+  valid = _valid_prompt(prompt)
   height = prompt.shape[-2]
   top = np.where(valid.any(-2), valid.argmax(-2), height)  # [..., W] first row with a return
   rows = np.arange(height).reshape((height, 1))

@@ -14,11 +14,12 @@ Outputs in `out_dir`
   max(d/gt, gt/d) < 1.25), `MAE_np`, `AbsRel_np`, `tau_np` (the same away from the reference
   prompts), `MAE_above`, `AbsRel_above`, `tau_above` (the same above each column's top
   return of the reference prompt, where the LiDAR does not reach), `TAE` (%, VDA-style:
-  integer pixels, round-and-splat, as before; also under `TAE_vda`), `TAE_release` and `TAE_release_tol` (%, the release's corrected TAE without and
-  with the 0.25 tolerance, the mean over all frame pairs with a comparable pixel, counted in
-  `TAE_release_pairs`), `frames` (images with valid GT), `frames_skipped`, `frames_np`,
-  `frames_above`, `sequences`, `delta2`, `delta3` (%), `rmse` (m), `sq_rel` (m), `prompt_mode`, `depth_range`
-  (the rule asked for), and for sweep settings the swept value (`beams` / `occlusion`).
+  integer pixels, round-and-splat, as before; also under `TAE_vda`), `TAE_release` and
+  `TAE_release_tol` (%, the release's corrected TAE without and with the 0.25 tolerance, the
+  mean over all frame pairs with a comparable pixel, counted in `TAE_release_pairs`), `frames`
+  (images with valid GT), `frames_skipped`, `frames_np`, `frames_above`, `sequences`,
+  `delta2`, `delta3` (%), `rmse` (m), `sq_rel` (m), `prompt_mode`, `depth_range` (the rule
+  asked for), and for sweep settings the swept value (`beams` / `occlusion`).
   Setting keys are `"64"`, `"32"`, ... (beams) and `"0"`, `"0.25"`, ... (occlusion ratio).
 * `frames.csv`: one row per (suite, setting, predictor, prompt mode, frame): source, scene,
   frame id, t, clip, condition, `N` and `T` (sources and clip length), `d_min`, `d_max` and

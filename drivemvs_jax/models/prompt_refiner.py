@@ -173,7 +173,8 @@ class PromptRefiner(nn.Module):
     if prompt_logits.shape != (b, h, w, k) or prompt_masks.shape != (b, h, w, k):
       raise ValueError(f"PromptRefiner: prompt_logits {prompt_logits.shape} and prompt_masks "
                        f"{prompt_masks.shape} must be [B,H,W,K] = {(b, h, w, k)}")
-    num_maps = k * self.levels + (1 if self.nearest_fill else 0)
+    fill_maps = 1 if self.nearest_fill else 0
+    num_maps = k * self.levels + fill_maps
     prediction = prediction.astype(jnp.float32)
     aux: Dict[str, Array] = {}
 
@@ -200,8 +201,8 @@ class PromptRefiner(nn.Module):
                                                    self.max_residual), 0.0)
       means.append(fill_residual[..., None])
       densities.append(has_fill.astype(jnp.float32)[..., None])
-      extra_inputs.append(jnp.where(has_fill, jnp.log1p(jnp.where(has_fill, distance, 0.0)) /
-                                    np.log1p(max(h, w)), 1.0)[..., None])
+      extra_inputs.append(jnp.where(has_fill, jnp.log1p(distance) / np.log1p(max(h, w)),
+                                    1.0)[..., None])
       aux.update(fill_logit=fill, fill_distance=distance)
     means = jnp.concatenate(means, -1)  # [B,H,W,M]
     densities = jnp.concatenate(densities, -1)
@@ -222,7 +223,7 @@ class PromptRefiner(nn.Module):
       aux[f"block_{i}_out"] = x
     x = nn.GroupNorm(num_groups=self.groups, epsilon=1e-5, dtype=self.dtype,
                      use_fast_variance=False, name="head_norm")(x)
-    bias = head_bias_init(self.levels, k, 1 if self.nearest_fill else 0)
+    bias = head_bias_init(self.levels, k, fill_maps)
     out = layers.Conv(num_maps + 2, 3, 1, 1, name="head_conv", dtype=self.dtype,
                       kernel_init=nn.initializers.zeros_init(),
                       bias_init=lambda *_: jnp.asarray(bias))(nn.gelu(x, approximate=False))
