@@ -7,8 +7,9 @@ Same code as the paper model at CPU size: a 12-block ViT of width 96 for the mon
 the Triple-Cues Combiner, 32 depth planes, 128x160 images, clips of T=2 frames with N=2
 sources, batch 2, prompts synthesised from the GT with 8..64 beams (the benchmark uses 16).
 Plus the parts the authors' release added to make the prompt pay (RELEASE.md): source prompts
-transferred into the reference view, the output-space prompt refiner, prompt modes drawn per
-clip, clip-consistent augmentation, stereo-failure augmentation and a far-range prompt cut.
+transferred into the reference view, the output-space prompt refiner (plus our nearest-prompt
+map), prompt modes drawn per clip, clip-consistent augmentation, stereo-failure augmentation
+and a far-range prompt cut.
 Arguments (`configs/tiny.py:steps=300,size=64x96`): `steps`, `size` (HxW,
 multiples of 16), `batch`.
 """
@@ -57,6 +58,11 @@ def get_config(arg=None):
   # pathways on this CPU, bench row in the README; hidden 16 cost +14%; the release uses 64).
   config.model.transfer_source_prompts = True
   config.model.prompt_refiner.update(enabled=True, hidden=8, feature_proj=8)
+  # Ours, not the release's (DECISIONS "The refiner's nearest-fill map"): the refiner may
+  # also blend in the residual to the nearest return, so that above the LiDAR's top beam a
+  # pixel the image calls far can take the depth of the return below it (the dark suite's
+  # shortfall, README "Where the prompt still loses"); `ablations/nearest_fill_off.py`.
+  config.model.prompt_refiner.nearest_fill = True
   # Prompt modes per clip (the release's 40/20/20/20) and stereo failures (static sources 15%,
   # pose-scale error +-30% 25%). The release's far-range prompt cut stays off here: with the
   # prompt-derived range in training (below) a cut also shrinks the planes' range below the

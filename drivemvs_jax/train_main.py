@@ -20,6 +20,7 @@ from ml_collections import config_flags
 
 from drivemvs_jax import cli
 from drivemvs_jax.data import sources
+from drivemvs_jax.train import checkpoint
 from drivemvs_jax.train import loop
 from drivemvs_jax.train import sharding
 
@@ -44,10 +45,11 @@ def main(argv):
   logging.getLogger("drivemvs_jax").setLevel(logging.INFO)
   try:
     loop.train_and_evaluate(flags.FLAGS.config, flags.FLAGS.workdir)
-  except (sources.DataError, sharding.LayoutError) as e:
+  except (sources.DataError, sharding.LayoutError, checkpoint.ResumeMismatchError) as e:
     # The user's data (or where the config looks for it; clip folders' ClipFormatError too),
-    # or a mesh / batch / cluster setting that does not fit the devices: the message names the
-    # file or the flag to set, a traceback would only bury it.
+    # a mesh / batch / cluster setting that does not fit the devices, or a checkpoint to
+    # resume saved by another model config: the message names the file or the flag to set, a
+    # traceback would only bury it.
     cli.usage_error(cli.prog_name(PROG), e)
 
 

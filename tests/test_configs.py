@@ -51,11 +51,11 @@ def test_ablations_flip_exactly_their_switch():
   assert not load("configs/ablations/std_off.py").model.decoder.temporal
   assert load("configs/ablations/no_temporal_loss.py").loss.beta == 0.0
   assert load("configs/mvsanywhere.py", "size=tiny").model.cost_volume.pacv is False
-  # The ablations of the prompt pathways and the nearest-fill variant: one switch each.
+  # The ablations of the prompt pathways and of the nearest-fill map: one switch each.
   flipped = {"refiner_off": ("model", "prompt_refiner", "enabled"),
              "transfer_off": ("model", "transfer_source_prompts"),
              "clip_aug_off": ("data", "clip_consistent"),
-             "nearest_fill": ("model", "prompt_refiner", "nearest_fill")}
+             "nearest_fill_off": ("model", "prompt_refiner", "nearest_fill")}
   base_dict = base.to_dict()
   for name, key in flipped.items():
     other = load(f"configs/ablations/{name}.py").to_dict()

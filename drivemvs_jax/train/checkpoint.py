@@ -1,6 +1,6 @@
 """Checkpoints: train state + Grain iterator state + config in one Orbax step directory.
 
-    W/config.json                      the run's config (written at start, read by tools)
+    W/config.json                      the run's config (written once the run has its state)
     W/checkpoints/<step>/state/        TrainState (StandardCheckpointHandler, sharded arrays)
     W/checkpoints/<step>/data/         Grain iterator state (process_<i>-of-<n>.json)
     W/checkpoints/<step>/config/       the config as JSON
@@ -194,6 +194,27 @@ class Checkpointer:
     out = self.manager.restore(int(step), args=ocp.args.Composite(**items))
     return out["state"], (out["config"] if "config" in saved else None)
 
+  def check_restorable(self, step: int, abstract_state: Any, model_config: Any) -> None:
+    """Raises `ResumeMismatchError` when `step`'s parameters are not those of
+    `abstract_state` (a model config other than the one the step was saved with, e.g. a
+    config file changed since the run started); the message names the model keys that
+    differ from the step's saved config and the override that resumes. Reads metadata only.
+    """
+    tree = self.manager.item_metadata(int(step))["state"]
+    tree = getattr(tree, "tree", tree)
+    saved = {k: tuple(v.shape) for k, v in _flatten(tree.get("params", {})).items()}
+    wanted = {k: tuple(v.shape) for k, v in _flatten(abstract_state.params).items()}
+    if saved == wanted:
+      return
+    saved_config = None
+    if "config" in self.item_names(step):
+      saved_config = self.manager.restore(
+          int(step), args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
+    raise ResumeMismatchError(resume_mismatch_message(
+        f"{self.directory}/{step}", saved, wanted,
+        (saved_config or {}).get("model") if isinstance(saved_config, Mapping) else None,
+        config_to_dict(model_config)))
+
   def item_names(self, step: int) -> set[str]:
     step_dir = self.directory / str(step)
     return {p.name for p in step_dir.iterdir() if p.is_dir()} if step_dir.exists() else set()
@@ -235,6 +256,64 @@ class InitSource:
   kind: str
   directory: epath.Path | None = None
   step: int | None = None
+
+
+class ResumeMismatchError(ValueError):
+  """A checkpoint to resume holds the parameters of another model than `--config`'s."""
+
+
+def _override_value(value: Any) -> str:
+  """`value` as `--config.KEY=` takes it (ml_collections parses the literal)."""
+  if isinstance(value, str):
+    return value
+  if isinstance(value, (list, tuple)):
+    inner = ",".join(_override_value(v) for v in value)
+    return f"({inner},)" if len(value) == 1 else f"({inner})"
+  return repr(value)
+
+
+def resume_mismatch_message(where: str, saved: Mapping[str, tuple], wanted: Mapping[str, tuple],
+                            saved_model: Mapping[str, Any] | None,
+                            model: Mapping[str, Any]) -> str:
+  """One line: how the parameter shapes {path: shape} of checkpoint `where` differ from the
+  ones the config wants, which `model` keys differ from the saved model config (keys the
+  saved config lacks are newer options; they count only when their value is not off), and
+  the `--config.model.*` overrides that give the saved model back."""
+  missing = sorted(set(wanted) - set(saved))
+  unused = sorted(set(saved) - set(wanted))
+  reshaped = sorted(k for k in set(saved) & set(wanted) if saved[k] != wanted[k])
+  parts = []
+  if missing:
+    parts.append(f"{len(missing)} not in the checkpoint (e.g. {missing[0]})")
+  if unused:
+    parts.append(f"{len(unused)} only in the checkpoint (e.g. {unused[0]})")
+  if reshaped:
+    k = reshaped[0]
+    parts.append(f"{len(reshaped)} of another shape (e.g. {k}: {saved[k]} saved, "
+                 f"{wanted[k]} wanted)")
+  message = f"{where}: its parameters do not fit --config's model ({'; '.join(parts)})"
+  if saved_model is None:
+    return message + ("; the step has no saved config to compare: resume with the config "
+                      "the run was trained with, or train into a new workdir")
+  flat_saved, flat_new = _flatten(saved_model), _flatten(model)
+  differ = [k for k in sorted(set(flat_saved) | set(flat_new))
+            if k in flat_saved and flat_saved[k] != flat_new.get(k)
+            or k not in flat_saved and flat_new[k] not in (False, None, 0, "", [])]
+  if not differ:
+    return message + ("; the model config is the one the step was saved with, so the code's "
+                      "model changed: resume with the code the run was trained with")
+  shown = differ[:4]
+  # A switch newer than the run was off in it (a newer option's "no key" is its off value).
+  back = {k: flat_saved[k] if k in flat_saved else False for k in shown
+          if k in flat_saved or isinstance(flat_new[k], bool)}
+  overrides = " ".join(f"--config.model.{k.replace('/', '.')}={_override_value(v)}"
+                       for k, v in back.items())
+  changes = ", ".join(f"model.{k.replace('/', '.')} (saved {flat_saved.get(k, 'absent')!r}, "
+                      f"--config {flat_new.get(k, 'absent')!r})" for k in shown)
+  more = f" and {len(differ) - len(shown)} more" if len(differ) > len(shown) else ""
+  how = overrides or "the run's own config"
+  return (f"{message}; the model config differs from the one the step was saved with in "
+          f"{changes}{more}: resume with {how}, or train into a new workdir")
 
 
 def _is_step_dir(path: epath.Path) -> bool:

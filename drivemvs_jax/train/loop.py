@@ -435,7 +435,6 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: PathLike
   sharding_lib.check_layout(config.mesh, tcfg.batch_size, num_devices=jax.device_count(),
                             process_count=process_count,
                             grad_accum_steps=tcfg.get("grad_accum_steps", 1))
-  ckpt_lib.write_config(workdir, config)
   mesh = sharding_lib.make_mesh(config.mesh)
   _log.info("mesh %s, global batch %d (%d per process)", dict(mesh.shape),
             int(tcfg.batch_size), int(tcfg.batch_size) // process_count)
@@ -474,6 +473,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: PathLike
                                async_save=bool(tcfg.get("async_checkpoints", True)))
   if source.kind in ("workdir", "resume"):
     src_ckpt = ckpt if source.kind == "workdir" else ckpt_lib.Checkpointer(source.directory)
+    # A config changed since the run started (say, a new default in configs/tiny.py) would
+    # otherwise fail deep inside Orbax: name the keys and the overrides that resume.
+    src_ckpt.check_restorable(source.step, target, config.model)
     has_data = "data" in src_ckpt.item_names(source.step)
     state, _ = src_ckpt.restore(source.step, target, train_it if has_data else None)
     if src_ckpt is not ckpt:
@@ -502,6 +504,9 @@ def train_and_evaluate(config: ml_collections.ConfigDict, workdir: PathLike
         _log.info("init_from %s batch_stats: %s", source.directory, stats_report.summary())
     else:
       _log.info("training from scratch")
+  # Written once the run has its state: a refused resume leaves the run's own config.json,
+  # which eval and predict read the model from.
+  ckpt_lib.write_config(workdir, config)
 
   # ---------------------------------------------------------------------- step functions
   train_step = training.train_step

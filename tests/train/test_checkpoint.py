@@ -281,3 +281,50 @@ def test_init_from_loads_batch_stats_of_a_converted_checkpoint(tmp_path):
                                          tmp_path / "params_only.npz", collection="batch_stats")
   assert not report.loaded and len(report.missing) == 2
   _equal_trees(stats, zeros(variables["batch_stats"]))
+
+
+def test_resume_with_another_model_config_names_the_keys_and_the_override(trained, tmp_path):
+  """A config changed since the run started (a new default in a config file) is refused
+  before Orbax's restore with the keys that differ and the override that gives them back."""
+  import types  # pylint: disable=g-import-not-at-top
+  _, st, shs, _, _ = trained
+  saved_model = {"prompt_refiner": {"enabled": True, "nearest_fill": False}, "num_planes": 32}
+  target = state_lib.abstract_with_shardings(st, shs)
+  with checkpoint.Checkpointer(tmp_path / "ck", keep=2, async_save=False) as ck:
+    ck.save(3, st, None, {"model": saved_model}, force=True)
+    ck.wait()
+    ck.check_restorable(3, target, ml_collections.ConfigDict(saved_model))  # same model: fine
+    params = jax.tree.map(lambda x: x, target.params)
+    params["prompt_refiner"] = {"fill_head": jax.ShapeDtypeStruct((3,), jnp.float32)}
+    kernel = params["combiner"]["fc1"]["kernel"]
+    params["combiner"]["fc1"]["kernel"] = jax.ShapeDtypeStruct(
+        kernel.shape[:-1] + (kernel.shape[-1] + 1,), kernel.dtype)
+    new_model = {"prompt_refiner": {"enabled": True, "nearest_fill": True}, "num_planes": 32,
+                 "motion": False}   # a newer option, off: not a difference
+    with pytest.raises(checkpoint.ResumeMismatchError) as e:
+      ck.check_restorable(3, types.SimpleNamespace(params=params),
+                          ml_collections.ConfigDict(new_model))
+  message = str(e.value)
+  assert "\n" not in message and f"{tmp_path / 'ck'}/3" in message
+  assert "1 not in the checkpoint (e.g. prompt_refiner/fill_head)" in message
+  assert f"(e.g. combiner/fc1/kernel: {tuple(kernel.shape)} saved" in message
+  assert "model.prompt_refiner.nearest_fill (saved False, --config True)" in message
+  assert "resume with --config.model.prompt_refiner.nearest_fill=False," in message
+  assert "motion" not in message and "num_planes" not in message
+
+
+def test_resume_mismatch_message_cases():
+  saved, wanted = {"a/k": (2, 3)}, {"a/k": (2, 4)}
+  msg = checkpoint.resume_mismatch_message("W/checkpoints/5", saved, wanted, None, {})
+  assert msg.startswith("W/checkpoints/5: its parameters do not fit --config's model (1 of "
+                        "another shape (e.g. a/k: (2, 3) saved, (2, 4) wanted))")
+  assert "no saved config" in msg
+  same = checkpoint.resume_mismatch_message("S", saved, wanted, {"x": 1}, {"x": 1})
+  assert "the code's model changed" in same
+  # A newer option switched on, a tuple value and a string value: the overrides parse back.
+  msg = checkpoint.resume_mismatch_message(
+      "S", saved, wanted, {"stages": [16, 24], "form": "paper"},
+      {"stages": [16, 32], "form": "release", "transfer": True})
+  assert "--config.model.form=paper --config.model.stages=(16,24) " in msg
+  assert "model.transfer (saved 'absent', --config True)" in msg
+  assert "--config.model.transfer=False" in msg   # a newer switch: off in the older run

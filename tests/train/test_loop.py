@@ -249,6 +249,30 @@ def test_sigterm_commits_the_step_reached_and_the_next_run_resumes_bit_identical
   assert f"profile of steps {profile_start}-{profile_end} written to" in logs[0], (why, stop)
 
 
+def test_resume_with_another_model_is_refused_naming_the_key(run_a, tmp_path, cache_dir):
+  """A workdir resumed with a changed model config (a default changed in a config file since
+  the run started): the loop stops before Orbax's restore with the key, both values and the
+  override that resumes, and leaves the run's config.json as it was (eval and predict read
+  the model from it)."""
+  work_a, _ = run_a
+  work = tmp_path / "changed"
+  _workdir_at_step(work_a, work, 2)
+  before = (work / "config.json").read_text()
+  proc = multihost.popen(["loop", CONFIG, str(work), json.dumps(
+      {"train.compilation_cache_dir": cache_dir, "model.prompt_refiner.enabled": True})],
+      multihost.worker_env(devices=1))
+  log, _ = proc.communicate(timeout=600)
+  assert proc.returncode != 0, log[-3000:]
+  assert re.search(r"ResumeMismatchError: \S+/checkpoints/2: its parameters do not fit "
+                   r"--config's model \(", log), log[-3000:]
+  assert re.search(r"\(\d+ not in the checkpoint \(e.g. prompt_refiner/", log), log[-3000:]
+  assert ("model.prompt_refiner.enabled (saved False, --config True): resume with "
+          "--config.model.prompt_refiner.enabled=False, or train into a new workdir") in log, \
+      log[-3000:]
+  assert (work / "config.json").read_text() == before
+  assert _committed_steps(work) == [2]
+
+
 @pytest.mark.heavy
 def test_sigkill_while_saving_keeps_committed_steps_and_a_second_invocation_extends(
     run_a, tmp_path, cache_dir):
