@@ -212,7 +212,7 @@ class Checkpointer:
           int(step), args=ocp.args.Composite(config=ocp.args.JsonRestore()))["config"]
     raise ResumeMismatchError(resume_mismatch_message(
         f"{self.directory}/{step}", saved, wanted,
-        (saved_config or {}).get("model") if isinstance(saved_config, Mapping) else None,
+        saved_config.get("model") if isinstance(saved_config, Mapping) else None,
         config_to_dict(model_config)))
 
   def item_names(self, step: int) -> set[str]:
